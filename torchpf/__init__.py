@@ -1,0 +1,25 @@
+"""torchpf: batched, differentiable-friendly particle filters for TorchRL agents under sensor noise.
+
+* :mod:`torchpf.models` - state-space models (prior, dynamics, observation likelihood).
+* :mod:`torchpf.resampling` - systematic, stratified, multinomial, residual; ESS.
+* :class:`ParticleFilter` - the batched bootstrap filter; :class:`KalmanFilter` - the exact reference.
+* :func:`fit_noise` - fit noise scales by gradient ascent on the log-evidence.
+* :class:`ParticleFilterTransform`, :class:`KalmanFilterTransform` - TorchRL transforms.
+"""
+
+from torchpf import models, resampling
+from torchpf.filter import FilterState, ParticleFilter
+from torchpf.fit import fit_noise
+from torchpf.kalman import KalmanFilter, KalmanState
+from torchpf.resampling import effective_sample_size
+
+__all__ = [
+    "FilterState",
+    "KalmanFilter",
+    "KalmanState",
+    "ParticleFilter",
+    "effective_sample_size",
+    "fit_noise",
+    "models",
+    "resampling",
+]

@@ -1,0 +1,121 @@
+"""The Kalman filter: the exact reference for linear-Gaussian models, and an extended Kalman
+filter (EKF) for a nonlinear observation such as the range-bearing radar.
+
+Same calling convention as :class:`torchpf.ParticleFilter` (``init``/``step``/``reset``/
+``estimate``/``run``), batched over any leading shape, differentiable end to end (so its exact
+log-evidence gradient is the oracle the particle filter's gradient is tested against).
+
+The model must give ``dynamics.jacobian`` and ``observation.jacobian`` (exact for the linear
+classes of :mod:`torchpf.models`); ``observation.residual`` wraps angle innovations.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+
+class KalmanState(NamedTuple):
+    """``mean [*B, D]``, ``cov [*B, D, D]``, ``log_evidence [*B]``, ``collapses [*B]`` (rows where an
+    observation was not finite and the update was skipped)."""
+
+    mean: Tensor
+    cov: Tensor
+    log_evidence: Tensor
+    collapses: Tensor
+
+
+class KalmanFilter(nn.Module):
+    """Kalman filter (EKF where the observation is nonlinear) for a :class:`StateSpaceModel`."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def init(self, batch_shape: Sequence[int] = (), observation: Tensor | None = None,
+             generator: torch.Generator | None = None) -> KalmanState:
+        """The prior of ``batch_shape`` rows, updated with ``observation`` if one is given."""
+        prior = self.model.prior
+        batch_shape = torch.Size(batch_shape)
+        d = prior.mean.shape[-1]
+        mean = prior.mean.expand(*batch_shape, d).clone()
+        cov = prior.covariance().to(mean).expand(*batch_shape, d, d).clone()
+        state = KalmanState(mean, cov, mean.new_zeros(batch_shape),
+                            torch.zeros(batch_shape, dtype=torch.long, device=mean.device))
+        return state if observation is None else self.update(state, observation)
+
+    def reset(self, state: KalmanState, mask: Tensor, observation: Tensor | None = None,
+              generator: torch.Generator | None = None) -> KalmanState:
+        """Re-initialise the rows where ``mask [*B]`` is True; other rows are unchanged."""
+        batch_shape = state.log_evidence.shape
+        if mask.numel() != batch_shape.numel():
+            raise ValueError(f"reset mask must have shape {tuple(batch_shape)}, got {tuple(mask.shape)}")
+        mask = mask.reshape(batch_shape)
+        fresh = self.init(batch_shape, observation=observation)
+        out = []
+        for old, new in zip(state, fresh):
+            m = mask.reshape(*batch_shape, *([1] * (old.dim() - len(batch_shape))))
+            out.append(torch.where(m, new, old))
+        return KalmanState(*out)
+
+    def predict(self, state: KalmanState, control: Tensor | None = None) -> KalmanState:
+        dyn = self.model.dynamics
+        jac = dyn.jacobian(state.mean, control)
+        mean = dyn.mean(state.mean, control)
+        cov = jac @ state.cov @ jac.mT + dyn.covariance().to(mean)
+        return state._replace(mean=mean, cov=cov)
+
+    def update(self, state: KalmanState, observation: Tensor) -> KalmanState:
+        obs = self.model.observation
+        z = observation.to(state.mean.dtype)
+        if z.shape[:-1] != state.mean.shape[:-1]:
+            raise ValueError(f"observation shape {tuple(z.shape)} does not match the filter's batch "
+                             f"shape {tuple(state.mean.shape[:-1])}")
+        h = obs.jacobian(state.mean)
+        innov = obs.residual(z, obs.predict(state.mean))
+        s = h @ state.cov @ h.mT + obs.covariance().to(z)
+        chol = torch.linalg.cholesky(s)
+        # K = P H^T S^-1
+        gain = torch.cholesky_solve(h @ state.cov, chol).mT
+        finite = torch.isfinite(innov).all(-1)
+        innov_safe = torch.where(finite.unsqueeze(-1), innov, torch.zeros_like(innov))
+        mean = state.mean + (gain @ innov_safe.unsqueeze(-1)).squeeze(-1)
+        eye = torch.eye(mean.shape[-1], dtype=mean.dtype, device=mean.device)
+        ikh = eye - gain @ h
+        cov = ikh @ state.cov @ ikh.mT + gain @ obs.covariance().to(z) @ gain.mT  # Joseph form
+        sol = torch.cholesky_solve(innov_safe.unsqueeze(-1), chol).squeeze(-1)
+        logdet = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
+        ll = -0.5 * ((innov_safe * sol).sum(-1) + logdet + z.shape[-1] * math.log(2 * math.pi))
+        m = finite.unsqueeze(-1)
+        return KalmanState(torch.where(m, mean, state.mean), torch.where(m.unsqueeze(-1), cov, state.cov),
+                           state.log_evidence + torch.where(finite, ll, torch.zeros_like(ll)),
+                           state.collapses + (~finite).long())
+
+    def step(self, state: KalmanState, observation: Tensor | None, control: Tensor | None = None,
+             generator: torch.Generator | None = None) -> KalmanState:
+        state = self.predict(state, control)
+        return state if observation is None else self.update(state, observation)
+
+    @staticmethod
+    def estimate(state: KalmanState) -> Tensor:
+        return state.mean
+
+    @staticmethod
+    def covariance(state: KalmanState) -> Tensor:
+        return state.cov
+
+    def run(self, observations: Tensor, controls: Tensor | None = None, generator=None,
+            batch_shape: Sequence[int] | None = None):
+        """Filter ``observations [T, *B, Z]``; returns ``(means [T, *B, D], final_state)``."""
+        if batch_shape is None:
+            batch_shape = observations.shape[1:-1]
+        state = self.init(batch_shape, observation=observations[0])
+        means = [state.mean]
+        for t in range(1, observations.shape[0]):
+            state = self.step(state, observations[t], None if controls is None else controls[t])
+            means.append(state.mean)
+        return torch.stack(means), state
