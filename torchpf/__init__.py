@@ -12,12 +12,15 @@ from torchpf.filter import FilterState, ParticleFilter
 from torchpf.fit import fit_noise
 from torchpf.kalman import KalmanFilter, KalmanState
 from torchpf.resampling import effective_sample_size
+from torchpf.transforms import KalmanFilterTransform, ParticleFilterTransform
 
 __all__ = [
     "FilterState",
     "KalmanFilter",
+    "KalmanFilterTransform",
     "KalmanState",
     "ParticleFilter",
+    "ParticleFilterTransform",
     "effective_sample_size",
     "fit_noise",
     "models",

@@ -1,0 +1,66 @@
+# Car navigation task (paper Sec. "Car Navigation (NEAT)", Appendix B; ../shared/SPEC.md "envs/car").
+# Coordinates are image pixels: x = column (right), y = row (down); a heading of 0 deg points to +x
+# and positive headings turn counter-clockwise on screen (left), as in the pygame tutorial.
+map:
+  width: 2000                  # px (paper: 2000 x 2080)
+  height: 2080
+  border_color: [255, 255, 255]   # PNG maps: this colour marks off-track (tutorial: white)
+  road_color: [64, 64, 64]        # colour to_png() paints the road
+  distance_cap: 128            # px; the distance field (sphere tracing) saturates here
+track:
+  default: paper               # built-in track used by CarEnv(track="default")
+  sample_spacing: 2.0          # px between centre-line samples
+  margin: 24                   # px kept free between the road and the map edge
+  checkpoint_spacing: 250      # px of centre line between checkpoints (rounded to divide the lap evenly)
+  trace:                       # deriving a PNG map's centre line by following the distance-field ridge
+    step: 8                    # px per tracing step
+    fan_deg: 60                # candidate directions within +- this of the current heading
+    fan_count: 25
+    lookahead: 4               # steps ahead at which candidates are scored
+    min_steps: 20              # steps before the loop may close
+  # Procedural closed tracks: a polar curve r(phi) = radius * (1 + sum a_k cos(k phi + p_k)),
+  # placed so the car's start lies on its centre line, heading along it, then scaled about the start
+  # to fit the map. harmonics: [k, a_k, p_k (rad)]; a seed jitters every phase by N(0, phase_jitter).
+  phase_jitter: 0.3
+  shapes:
+    paper: {width: 130, radius: 800, harmonics: [[3, 0.34, 0.0], [5, 0.07, 0.6]]}   # default: tight turns
+    oval: {width: 170, radius: 800, harmonics: [[2, 0.25, 0.0]]}
+    clover: {width: 120, radius: 800, harmonics: [[4, 0.30, 0.0], [8, 0.03, 0.0]]}
+    wavy: {width: 110, radius: 800, harmonics: [[6, 0.12, 0.0], [2, 0.15, 1.0]]}
+    circle: {width: 150, radius: 700, harmonics: []}
+car:
+  size: 40                     # px, square sprite; a corner on border = crash
+  start: [830, 920]            # centre, px (paper)
+  start_heading: 0.0           # deg
+  start_speed: 20              # px per step (paper: ~20)
+  min_speed: 12
+  max_speed: 40                # the tutorial has no cap; ours is a config value
+  speed_step: 2
+  turn_deg: 10
+  max_steps: 500
+actions: [left, right, slower, faster]   # index order of the 4 discrete actions
+radar:
+  angles_deg: [-90, -45, 0, 45, 90]      # relative to the heading (negative: right)
+  max_length: 300              # px
+  input_scale: 30              # the tutorial feeds the net distance / 30
+noise:
+  angle_noise: 0.0             # deg, sigma_theta on each ray's direction (paper sweeps 0-20)
+  distance_noise: 0.0          # px, sigma_d on each reading (paper sweeps 0-50)
+reward:
+  checkpoint_bonus: 100.0      # per checkpoint passed (on top of the px of progress along the centre line)
+filter:
+  radar:                       # the paper's filter: one PF per radar, state = the reading (px)
+    num_particles: 30
+    process_sigma: 12.0        # px, added to the turn-aware local-wall prediction
+    turn_sigma: 30.0           # px, extra process noise on a turning step
+    sigma_floor: 2.0           # px, observation sigma = sqrt(floor^2 + sigma_d^2 + (px_per_deg sigma_theta)^2)
+    px_per_deg: 3.0
+  pose:                        # Monte Carlo localisation on the known map, state = (x, y, heading)
+    num_particles: 100
+    prior_sigma_xy: 4.0        # px around the known start
+    prior_sigma_heading: 2.0   # deg
+    process_sigma_xy: 2.0      # px per step
+    process_sigma_heading: 1.0 # deg per step
+    sigma_floor: 4.0           # px, as for the radar filter
+    px_per_deg: 3.0
+    outlier_weight: 0.1        # mixture weight of a uniform [0, max_length] outlier component

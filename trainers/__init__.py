@@ -1,0 +1,1 @@
+"""Trainers, one runnable module per algorithm (``python -m trainers.qtable``), CleanRL-style."""
