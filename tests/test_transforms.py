@@ -205,3 +205,32 @@ def test_cuda():
     check_env_specs(env)
     td = env.rollout(20, break_when_any_done=False)
     assert td["next", "observation"].device.type == "cuda"
+
+
+def test_step_and_maybe_reset_draws_only_the_reset_rows():
+    # TorchRL's maybe_reset passes the "_reset" mask without the filter state: the transform must
+    # still draw prior particles for the reset rows only, and the merge must keep the other rows.
+    env = make("pf", batch=6, num_particles=32)
+    td = env.reset()
+    drawn = []
+    model = env.transform.model
+    sample_prior = model.sample_prior
+
+    def spy(batch_shape, n, generator=None, observation=None):
+        drawn.append(tuple(batch_shape))
+        return sample_prior(batch_shape, n, generator=generator, observation=observation)
+
+    model.sample_prior = spy
+    resets = 0
+    for _ in range(60):
+        td.set("action", torch.randint(24, (6,)))
+        out, nxt = env.step_and_maybe_reset(td)
+        done = out["next", "done"].squeeze(-1)
+        carried = ~done
+        assert torch.equal(nxt["pf", "_particles"][carried], out["next", "pf", "_particles"][carried])
+        if done.any():
+            resets += 1
+            assert drawn[-1] == (int(done.sum()),)
+            assert (nxt["pf", "_particles"][done].mean(-2) - torch.tensor([2.8, 2.8])).norm(dim=-1).max() < 0.3
+        td = nxt
+    assert resets > 3

@@ -205,14 +205,22 @@ class _FilterTransform(Transform):
         observation = self.model.measurement(tensordict_reset)
         gen = self._gen(observation.device)
         reset = tensordict.get("_reset", None) if tensordict is not None else None
-        old = self._read_state(tensordict) if tensordict is not None else None
-        if reset is None or old is None or bool(reset.all()):
-            state = flt.init(batch, observation=observation, generator=gen)
-        else:
-            env_mask = reset.reshape(tensordict_reset.batch_size)
-            mask = env_mask.reshape(*env_mask.shape, *([1] * len(self.model.batch_shape))).expand(batch)
-            state = flt.reset(old, mask, observation=observation, generator=gen)
-        return self._write(tensordict_reset, state)
+        if reset is None or bool(reset.all()):
+            return self._write(tensordict_reset, flt.init(batch, observation=observation, generator=gen))
+        # Partial reset: fresh rows are drawn for the masked envs only. TorchRL's maybe_reset passes
+        # the "_reset" mask alone (no state): the other rows then get a blank placeholder, which
+        # TorchRL replaces with those rows' previous values when it merges the reset output back.
+        old = self._read_state(tensordict)
+        if old is None:
+            old = self._blank_state(batch, observation.device)
+        env_mask = reset.reshape(tensordict_reset.batch_size)
+        mask = env_mask.reshape(*env_mask.shape, *([1] * len(self.model.batch_shape))).expand(batch)
+        return self._write(tensordict_reset, flt.reset(old, mask, observation=observation, generator=gen))
+
+    def _blank_state(self, batch: torch.Size, device):
+        specs = self._state_specs(batch, device, torch.get_default_dtype())
+        return self.state_class(*(torch.zeros(*batch, *shape, dtype=dt, device=device)
+                                  for shape, dt in (specs[f] for f in self.state_class._fields)))
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         flt = self.filter
