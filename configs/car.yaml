@@ -6,10 +6,11 @@ map:
   height: 2080
   border_color: [255, 255, 255]   # PNG maps: this colour marks off-track (tutorial: white)
   road_color: [64, 64, 64]        # colour to_png() paints the road
-  distance_cap: 128            # px; the distance field (sphere tracing) saturates here
+  distance_cap: 80             # px; the distance field (sphere tracing, ridge tracing) saturates here
 track:
   default: paper               # built-in track used by CarEnv(track="default")
   sample_spacing: 2.0          # px between centre-line samples
+  arc_cell: 4                  # px; progress along the centre line is looked up on cells this size
   margin: 24                   # px kept free between the road and the map edge
   checkpoint_spacing: 250      # px of centre line between checkpoints (rounded to divide the lap evenly)
   trace:                       # deriving a PNG map's centre line by following the distance-field ridge
@@ -51,8 +52,10 @@ reward:
 filter:
   radar:                       # the paper's filter: one PF per radar, state = the reading (px)
     num_particles: 30
-    process_sigma: 12.0        # px, added to the turn-aware local-wall prediction
-    turn_sigma: 30.0           # px, extra process noise on a turning step
+    # px, per radar (-90, -45, 0, 45, 90), added to the turn-aware local-wall prediction: about the
+    # prediction's own RMSE from true readings on the default track (side rays ~2 px, diagonals ~40)
+    process_sigma: [4.0, 40.0, 10.0, 25.0, 4.0]
+    turn_sigma: [4.0, 40.0, 60.0, 25.0, 4.0]     # px, extra (in quadrature) on a turning step
     sigma_floor: 2.0           # px, observation sigma = sqrt(floor^2 + sigma_d^2 + (px_per_deg sigma_theta)^2)
     px_per_deg: 3.0
   pose:                        # Monte Carlo localisation on the known map, state = (x, y, heading)

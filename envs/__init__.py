@@ -7,13 +7,8 @@ Each env has ``state_space_model()``: the :mod:`torchpf.models` model of its own
 sensor, which is all a filter learns about the env.
 """
 
+from envs.car import CarEnv
 from envs.grid import GridNavEnv
+from envs.tracks import Track
 
-__all__ = ["GridNavEnv"]
-
-try:  # the car env lands separately; the grid env must not depend on it
-    from envs.car import CarEnv  # noqa: F401
-
-    __all__.append("CarEnv")
-except ImportError:  # pragma: no cover
-    pass
+__all__ = ["CarEnv", "GridNavEnv", "Track"]

@@ -75,6 +75,9 @@ def find_state_space_model(env: EnvBase):
                      "state_space_model() method; pass model= (a torchpf.models.StateSpaceModel)")
 
 
+DEFAULT_NUM_PARTICLES = 500  # the paper's grid filter; models may carry their own count
+
+
 class _FilterTransform(Transform):
     """Shared machinery: spec registration, state (un)packing, reset and step. Subclasses say which
     filter to build and how its state tuple is laid out."""
@@ -246,7 +249,9 @@ class ParticleFilterTransform(_FilterTransform):
 
     Args:
         model: the state-space model; ``None`` takes ``env.state_space_model()`` from the env.
-        num_particles, resampling, ess_threshold, gradient: as :class:`torchpf.ParticleFilter`.
+        num_particles: particles per filter; ``None`` takes the model's ``num_particles`` attribute if it
+            has one (the car's per-radar filter: 30), else 500 (the paper's grid filter).
+        resampling, ess_threshold, gradient: as :class:`torchpf.ParticleFilter`.
         out_key: where the estimate goes (default ``"observation"``); its raw value moves to
             ``measurement_key`` (default ``"measurement"``).
         prefix: the sub-tensordict holding state and diagnostics (default ``"pf"``).
@@ -257,22 +262,27 @@ class ParticleFilterTransform(_FilterTransform):
     state_class = FilterState
     private_fields = ("particles", "log_weights")
 
-    def __init__(self, model=None, num_particles: int = 500, resampling: str = "systematic",
+    def __init__(self, model=None, num_particles: int | None = None, resampling: str = "systematic",
                  ess_threshold: float = 0.5, gradient: str | None = None, *, out_key="observation",
                  measurement_key="measurement", prefix: str = "pf", seed: int | None = None, **filter_kwargs):
         super().__init__(model, out_key=out_key, measurement_key=measurement_key, prefix=prefix, seed=seed)
-        # validate now (bad values should fail where they enter, not at the first reset)
-        ParticleFilter(torch.nn.Module(), num_particles=num_particles, resampling=resampling,
-                       ess_threshold=ess_threshold, gradient=gradient, **filter_kwargs)
-        self.filter_kwargs = dict(num_particles=num_particles, resampling=resampling,
-                                  ess_threshold=ess_threshold, gradient=gradient, **filter_kwargs)
+        # validate now: bad values fail where they enter, not at the first reset
+        ParticleFilter(torch.nn.Module(), num_particles=DEFAULT_NUM_PARTICLES if num_particles is None
+                       else num_particles, resampling=resampling, ess_threshold=ess_threshold,
+                       gradient=gradient, **filter_kwargs)
+        self._num_particles = num_particles
+        self.filter_kwargs = dict(resampling=resampling, ess_threshold=ess_threshold, gradient=gradient,
+                                  **filter_kwargs)
 
     @property
     def num_particles(self) -> int:
-        return self.filter_kwargs["num_particles"]
+        return self.filter.num_particles
 
     def _build_filter(self, model):
-        return ParticleFilter(model, **self.filter_kwargs)
+        n = self._num_particles
+        if n is None:  # the model's own count (the car's per-radar filter: 30), else the default
+            n = int(getattr(model, "num_particles", DEFAULT_NUM_PARTICLES))
+        return ParticleFilter(model, num_particles=n, **self.filter_kwargs)
 
     def _state_specs(self, batch_shape, device, dtype):
         n, d = self.num_particles, self.model.state_dim

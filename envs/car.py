@@ -1,0 +1,594 @@
+"""The car-with-radars task (paper Sec. "Car Navigation (NEAT)", Appendix B; SPEC.md "envs/car").
+
+A batch-locked TorchRL env: ``B`` independent cars on one :class:`envs.tracks.Track`, stepped as
+tensors with no window. Per step each car applies one of 4 actions (``0`` turn left 10 deg, ``1``
+turn right 10 deg, ``2`` slow down 2 px/step (min 12), ``3`` speed up 2 (max from the config)),
+moves ``speed`` px along its new heading, crashes (``terminated``) when any corner of its 40 x 40 px
+square lies on a border pixel, and reads 5 radars at -90, -45, 0, 45, 90 deg (max 300 px) with
+angle noise ``angle_noise`` (deg, on each ray's direction) and distance noise ``distance_noise``
+(px, on each reading; readings are not clipped). Episodes end after ``max_steps`` (``truncated``).
+
+Keys: ``observation`` ``[B, 5]`` the noisy readings (what the net sees), ``true_radar`` ``[B, 5]``,
+``pose`` ``[B, 4]`` = (x, y, heading deg, speed) (evaluation only), ``speed`` ``[B, 1]`` (odometry
+the filters may use), ``progress`` ``[B, 1]`` px along the centre line since the start (laps
+included, negative when driving backwards), ``checkpoints`` ``[B, 1]`` passed, ``laps`` ``[B, 1]``,
+``distance`` ``[B, 1]`` px travelled. Reward = progress gained this step + ``checkpoint_bonus``
+per new checkpoint, so the episode return is the NEAT fitness of SPEC.md (it grows with laps and
+speed and does not saturate). A checkpoint counts once, the first time the car's furthest
+progress passes it.
+
+Heading convention: image pixels (x right, y down); heading 0 points to +x, positive headings
+turn left (counter-clockwise on screen); ``pose`` holds degrees wrapped to [-180, 180).
+
+Actions: ``Categorical(4)`` indices ``[B]`` or ``[B, 1]``, or one-hot ``[B, 4]`` (the argmax is used).
+
+Filters (``env.state_space_model(kind=...)``, used by ``torchpf.ParticleFilterTransform``):
+
+* ``"radar"`` (the paper's): 5 independent filters per car (model ``batch_shape (5,)``, state = one
+  reading, 30 particles each). The prediction is turn-aware: each filter's particles are hit points
+  on a local wall whose direction comes from the current estimates of the neighbouring ray on the
+  same side (-90 with -45, 45 with 90; the front ray assumes a wall facing it); the car's known
+  motion (turn, then ``speed`` px) is dead-reckoned and the new ray is intersected with that wall.
+  Process noise is larger on turning steps. It needs no map and no pose.
+* ``"pose"`` (beyond the paper): Monte Carlo localisation. Particles over (x, y, heading) start at
+  the known start pose, move by the known controls, and are weighted by comparing the 5 readings
+  with rays cast from each particle on the known map (Gaussian plus a uniform outlier component).
+  The net then gets the 5 rays cast from the estimated pose. The car's motion is deterministic, so
+  this filter's prediction is nearly exact: it can remove most of the noise.
+
+Example::
+
+    >>> from envs.car import CarEnv
+    >>> env = CarEnv(batch_size=[8], angle_noise=10.0, distance_noise=25.0)
+    >>> env.set_seed(0)
+    >>> td = env.rollout(20, break_when_any_done=False)
+    >>> td["next", "observation"].shape, td["next", "reward"].shape
+    (torch.Size([8, 20, 5]), torch.Size([8, 20, 1]))
+    >>> from torchrl.envs import TransformedEnv
+    >>> from torchpf.transforms import ParticleFilterTransform
+    >>> penv = TransformedEnv(CarEnv(batch_size=[8], distance_noise=25.0),
+    ...                       ParticleFilterTransform(num_particles=30, seed=0))
+    >>> penv.rollout(5, break_when_any_done=False)["next", "measurement"].shape
+    torch.Size([8, 5, 5])
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor, nn
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from envs.tracks import Track
+from envs.tracks import _cfg as _track_cfg
+from torchpf.models import (
+    AdditiveGaussianDynamics,
+    GaussianObservation,
+    GaussianPrior,
+    StateSpaceModel,
+    wrap_angle,
+)
+
+NUM_ACTIONS = 4
+LEFT, RIGHT, SLOWER, FASTER = range(NUM_ACTIONS)
+
+
+def _cfg() -> dict:
+    return _track_cfg()
+
+
+def _nonneg(name: str, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number >= 0, got {value!r}") from None
+    if not math.isfinite(v) or v < 0:
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return v
+
+
+def resolve_track(track) -> Track:
+    """``"default"``, a built-in name, a :class:`Track` or a PNG path -> a :class:`Track`."""
+    if isinstance(track, Track):
+        return track
+    if isinstance(track, (str, Path)):
+        name = str(track)
+        cfg = _cfg()
+        if name == "default":
+            name = cfg["track"]["default"]
+        if name in cfg["track"]["shapes"]:
+            return Track.builtin(name)
+        if Path(name).suffix.lower() == ".png" or Path(name).is_file():
+            return Track.from_png(name)
+        raise ValueError(f"track must be 'default', a built-in name {sorted(cfg['track']['shapes'])}, "
+                         f"a Track or a PNG path; got {track!r}")
+    raise ValueError(f"track must be 'default', a built-in name, a Track or a PNG path; got {track!r}")
+
+
+def action_index(action: Tensor, batch_size: int | None = None) -> Tensor:
+    """Action indices ``[B]`` from indices ``[B]`` / ``[B, 1]`` or a one-hot ``[B, 4]`` (argmax)."""
+    if action.dim() >= 1 and action.shape[-1] == NUM_ACTIONS and (
+            action.dim() >= 2 or (batch_size is not None and batch_size != NUM_ACTIONS)):
+        return action.argmax(-1)
+    if action.dim() >= 2 and action.shape[-1] == 1:
+        action = action.squeeze(-1)
+    a = action.long()
+    if action.is_floating_point() and bool((a != action).any()):
+        raise ValueError("action must hold integer indices in 0..3 or a one-hot [B, 4]")
+    return a
+
+
+class CarEnv(EnvBase):
+    """``B`` cars with 5 noisy radars on a track; see the module docstring.
+
+    Args:
+        batch_size: ``[B]``, the number of cars.
+        track: ``"default"`` (the config's, ``"paper"``), a built-in name, a :class:`Track` or a PNG path.
+        start: (x, y) px of the car's centre (default: the track's start), must be on the road.
+        start_heading: deg (default: the track's).
+        angle_noise: sigma_theta in deg on each ray's direction.
+        distance_noise: sigma_d in px on each reading.
+        max_speed, max_steps: default from ``configs/car.yaml``.
+        device: where the tensors live.
+    """
+
+    batch_locked = True
+
+    def __init__(self, batch_size: Sequence[int] | int = (1,), track="default", start=None, start_heading=None,
+                 angle_noise: float | None = None, distance_noise: float | None = None,
+                 max_speed: float | None = None, max_steps: int | None = None, device=None):
+        cfg = _cfg()
+        if isinstance(batch_size, int) and not isinstance(batch_size, bool):
+            batch_size = [batch_size]
+        try:
+            bs = torch.Size(batch_size)
+        except (TypeError, ValueError):
+            raise ValueError(f"batch_size must be [B], got {batch_size!r}") from None
+        if len(bs) != 1 or bs[0] <= 0:
+            raise ValueError(f"batch_size must be [B] with B >= 1 (one dim: the cars), got {batch_size!r}")
+        super().__init__(batch_size=bs, device=device)
+        self.num_cars = bs[0]
+        dev = self.device if self.device is not None else torch.device("cpu")
+        self._dev = dev
+
+        self.track = resolve_track(track).to(dev)
+        car = cfg["car"]
+        sx, sy = self.track.start if start is None else start
+        self.start = self.track._check_start((sx, sy), self.track.name)
+        self.start_heading = float(self.track.start_heading if start_heading is None else start_heading)
+        if not math.isfinite(self.start_heading):
+            raise ValueError(f"start_heading must be a finite number of degrees, got {start_heading!r}")
+        self.angle_noise = _nonneg("angle_noise", cfg["noise"]["angle_noise"] if angle_noise is None else angle_noise)
+        self.distance_noise = _nonneg("distance_noise",
+                                      cfg["noise"]["distance_noise"] if distance_noise is None else distance_noise)
+        self.car_size = float(car["size"])
+        self.start_speed = float(car["start_speed"])
+        self.min_speed = float(car["min_speed"])
+        self.max_speed = _nonneg("max_speed", car["max_speed"] if max_speed is None else max_speed)
+        if not self.min_speed <= self.start_speed <= self.max_speed:
+            raise ValueError(f"max_speed must be >= the start speed {self.start_speed} (min {self.min_speed}), "
+                             f"got {self.max_speed}")
+        self.speed_step = float(car["speed_step"])
+        self.turn = math.radians(float(car["turn_deg"]))
+        max_steps = car["max_steps"] if max_steps is None else max_steps
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps <= 0:
+            raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
+        self.max_steps = max_steps
+        self.radar_angles = torch.tensor(cfg["radar"]["angles_deg"], dtype=torch.float32, device=dev).deg2rad()
+        self.max_length = float(cfg["radar"]["max_length"])
+        self.checkpoint_bonus = float(cfg["reward"]["checkpoint_bonus"])
+        corner = torch.tensor([45.0, 135.0, 225.0, 315.0], device=dev).deg2rad()
+        self._corner_angles = corner
+        self._corner_radius = self.car_size / 2.0 * math.sqrt(2.0)
+
+        x0 = torch.tensor([self.start[0]], device=dev)
+        y0 = torch.tensor([self.start[1]], device=dev)
+        h0 = torch.tensor([math.radians(self.start_heading)], device=dev)
+        if bool(self._crashed(x0, y0, h0).any()):
+            raise ValueError(f"the car's {self.car_size:.0f} px footprint at start {self.start} heading "
+                             f"{self.start_heading} deg overlaps the border of track {self.track.name!r}")
+        arc0 = self.track.arc_at(x0, y0)
+        self._start_arc = float(arc0) if torch.isfinite(arc0).all() else 0.0
+
+        self.rng = torch.Generator(device=dev)
+        self.rng.manual_seed(int(torch.empty((), dtype=torch.int64).random_().item()))
+        b = self.num_cars
+        z = torch.zeros(b, device=dev)
+        self._x, self._y, self._h, self._v = z.clone(), z.clone(), z.clone(), z.clone()
+        self._steps = torch.zeros(b, dtype=torch.long, device=dev)
+        self._progress, self._best, self._distance = z.clone(), z.clone(), z.clone()
+        self._last_arc = z.clone()
+        self._checkpoints = torch.zeros(b, dtype=torch.long, device=dev)
+        self._make_specs()
+
+    # -- specs -----------------------------------------------------------------------------------
+    def _make_specs(self) -> None:
+        b, dev = self.num_cars, self._dev
+        f32 = torch.float32
+        self.observation_spec = Composite(
+            observation=Unbounded((b, 5), dtype=f32, device=dev),
+            true_radar=Unbounded((b, 5), dtype=f32, device=dev),
+            pose=Unbounded((b, 4), dtype=f32, device=dev),
+            speed=Unbounded((b, 1), dtype=f32, device=dev),
+            progress=Unbounded((b, 1), dtype=f32, device=dev),
+            distance=Unbounded((b, 1), dtype=f32, device=dev),
+            checkpoints=Unbounded((b, 1), dtype=torch.int64, device=dev),
+            laps=Unbounded((b, 1), dtype=torch.int64, device=dev),
+            shape=(b,), device=dev)
+        self.action_spec = Categorical(NUM_ACTIONS, shape=(b,), dtype=torch.int64, device=dev)
+        self.reward_spec = Unbounded((b, 1), dtype=f32, device=dev)
+        self.full_done_spec = Composite(
+            done=Categorical(2, (b, 1), dtype=torch.bool, device=dev),
+            terminated=Categorical(2, (b, 1), dtype=torch.bool, device=dev),
+            truncated=Categorical(2, (b, 1), dtype=torch.bool, device=dev),
+            shape=(b,), device=dev)
+
+    # -- physics ---------------------------------------------------------------------------------
+    def _crashed(self, x: Tensor, y: Tensor, h: Tensor) -> Tensor:
+        a = h.unsqueeze(-1) + self._corner_angles
+        cx = x.unsqueeze(-1) + self._corner_radius * a.cos()
+        cy = y.unsqueeze(-1) - self._corner_radius * a.sin()
+        return self.track.is_border(cx, cy).any(-1)
+
+    def cast(self, x: Tensor, y: Tensor, heading: Tensor, angle_noise: float = 0.0) -> Tensor:
+        """The 5 radar distances ``[*S, 5]`` for poses ``[*S]`` (heading in rad), rays perturbed by
+        ``N(0, angle_noise deg)`` each when ``angle_noise > 0`` (drawn from ``self.rng``)."""
+        a = heading.unsqueeze(-1) + self.radar_angles
+        if angle_noise > 0:
+            a = a + math.radians(angle_noise) * torch.randn(a.shape, generator=self.rng, device=a.device)
+        return self.track.cast(x.unsqueeze(-1), y.unsqueeze(-1), a, self.max_length)
+
+    def _readings(self) -> tuple[Tensor, Tensor]:
+        if self.angle_noise > 0:  # the true and the perturbed rays in one batched cast
+            a = self._h.unsqueeze(-1) + self.radar_angles
+            a_noisy = a + math.radians(self.angle_noise) * torch.randn(a.shape, generator=self.rng, device=a.device)
+            both = self.track.cast(self._x.unsqueeze(-1), self._y.unsqueeze(-1), torch.cat([a, a_noisy], -1),
+                                   self.max_length)
+            true, noisy = both[:, :5], both[:, 5:]
+        else:
+            true = noisy = self.cast(self._x, self._y, self._h)
+        if self.distance_noise > 0:
+            noisy = noisy + self.distance_noise * torch.randn(noisy.shape, generator=self.rng, device=noisy.device)
+        return noisy, true
+
+    def _output(self, observation: Tensor, true: Tensor) -> TensorDict:
+        heading_deg = torch.rad2deg(wrap_angle(self._h))
+        laps = torch.div(self._progress, self.track.length, rounding_mode="floor").long()
+        return TensorDict({
+            "observation": observation, "true_radar": true,
+            "pose": torch.stack([self._x, self._y, heading_deg, self._v], -1),
+            "speed": self._v.unsqueeze(-1), "progress": self._progress.unsqueeze(-1),
+            "distance": self._distance.unsqueeze(-1), "checkpoints": self._checkpoints.unsqueeze(-1),
+            "laps": laps.unsqueeze(-1),
+        }, batch_size=self.batch_size, device=self.device)
+
+    # -- EnvBase hooks ---------------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        m = torch.ones(self.num_cars, dtype=torch.bool, device=self._dev) if mask is None else \
+            mask.reshape(self.num_cars).to(self._dev)
+
+        def put(buf: Tensor, value) -> Tensor:
+            return torch.where(m, torch.as_tensor(value, dtype=buf.dtype, device=buf.device), buf)
+
+        self._x, self._y = put(self._x, self.start[0]), put(self._y, self.start[1])
+        self._h, self._v = put(self._h, math.radians(self.start_heading)), put(self._v, self.start_speed)
+        self._steps = put(self._steps, 0)
+        self._progress, self._best = put(self._progress, 0.0), put(self._best, 0.0)
+        self._distance, self._last_arc = put(self._distance, 0.0), put(self._last_arc, self._start_arc)
+        self._checkpoints = put(self._checkpoints, 0)
+        out = self._output(*self._readings())
+        false = torch.zeros(self.num_cars, 1, dtype=torch.bool, device=self._dev)
+        out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        a = action_index(tensordict.get("action"), self.num_cars).to(self._dev).reshape(self.num_cars)
+        if bool(((a < 0) | (a >= NUM_ACTIONS)).any()):
+            raise ValueError(f"actions must be indices in 0..{NUM_ACTIONS - 1}, got {a.tolist()}")
+        turn = torch.where(a == LEFT, self.turn, torch.where(a == RIGHT, -self.turn, 0.0))
+        dv = torch.where(a == SLOWER, -self.speed_step, torch.where(a == FASTER, self.speed_step, 0.0))
+        self._h = wrap_angle(self._h + turn)
+        self._v = (self._v + dv).clamp(self.min_speed, self.max_speed)
+        self._x = self._x + self._v * self._h.cos()
+        self._y = self._y - self._v * self._h.sin()
+        self._distance = self._distance + self._v
+        crashed = self._crashed(self._x, self._y, self._h)
+
+        length = self.track.length
+        arc = self.track.arc_at(self._x, self._y)
+        valid = torch.isfinite(arc)
+        ds = torch.remainder(arc - self._last_arc + length / 2.0, length) - length / 2.0
+        ds = torch.where(valid, ds, torch.zeros_like(ds))
+        self._last_arc = torch.where(valid, arc, self._last_arc)
+        self._progress = self._progress + ds
+        self._best = torch.maximum(self._best, self._progress)
+        spacing = self.track.checkpoint_spacing
+        passed = (torch.floor((self._start_arc + self._best) / spacing)
+                  - math.floor(self._start_arc / spacing)).long()
+        new = passed - self._checkpoints
+        self._checkpoints = passed
+        reward = ds + self.checkpoint_bonus * new.float()
+
+        self._steps = self._steps + 1
+        out = self._output(*self._readings())
+        terminated = crashed.unsqueeze(-1)
+        truncated = (self._steps >= self.max_steps).unsqueeze(-1) & ~terminated
+        out.update({"reward": reward.unsqueeze(-1), "terminated": terminated, "truncated": truncated,
+                    "done": terminated | truncated})
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            self.rng.seed()
+        else:
+            self.rng.manual_seed(int(seed))
+
+    # -- filters ---------------------------------------------------------------------------------
+    def state_space_model(self, kind: str = "radar") -> StateSpaceModel:
+        """The filter's model: ``"radar"`` (one PF per radar, the paper's) or ``"pose"`` (MCL).
+
+        Sizes and noise scales come from ``configs/car.yaml`` (``filter``) and this env's noise.
+        ``model.num_particles`` is the configured particle count (pass it to the filter/transform).
+        """
+        if kind == "radar":
+            return RadarFilterModel(self)
+        if kind == "pose":
+            return PoseFilterModel(self)
+        raise ValueError(f"kind must be 'radar' or 'pose', got {kind!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Filter models
+# ----------------------------------------------------------------------------------------------
+def _observation_sigma(fcfg: dict, env: CarEnv) -> float:
+    return math.sqrt(fcfg["sigma_floor"] ** 2 + env.distance_noise ** 2 + (fcfg["px_per_deg"] * env.angle_noise) ** 2)
+
+
+class _CarControl(nn.Module):
+    """Shared control hook: (turn rad, new speed) from the action and the pre-step ``speed``."""
+
+    def _setup_control(self, env: CarEnv) -> None:
+        self.turn, self.speed_step = env.turn, env.speed_step
+        self.min_speed, self.max_speed = env.min_speed, env.max_speed
+        self.num_cars = env.num_cars
+
+    def car_control(self, tensordict) -> Tensor:
+        a = action_index(tensordict.get("action"), self.num_cars)
+        speed = tensordict.get("speed")[..., 0]
+        a = a.reshape(speed.shape)
+        turn = torch.where(a == LEFT, self.turn, torch.where(a == RIGHT, -self.turn, 0.0))
+        dv = torch.where(a == SLOWER, -self.speed_step, torch.where(a == FASTER, self.speed_step, 0.0))
+        v = (speed + dv).clamp(self.min_speed, self.max_speed)
+        return torch.stack([turn.to(speed.dtype), v], -1)
+
+
+class ReadingPrior(nn.Module):
+    """Particles around the first reading, ``N(z, sigma^2)`` (uniform on ``[0, max]`` without one)."""
+
+    def __init__(self, sigma: float, max_length: float):
+        super().__init__()
+        self.sigma, self.max_length = float(sigma), float(max_length)
+        self.state_dim = 1
+
+    def sample(self, shape, generator=None, observation: Tensor | None = None) -> Tensor:
+        if observation is None:
+            return self.max_length * torch.rand((*shape, 1), generator=generator)
+        eps = torch.randn((*shape, 1), generator=generator, device=observation.device, dtype=observation.dtype)
+        return observation.unsqueeze(-2) + self.sigma * eps
+
+
+class LocalWallDynamics(nn.Module):
+    """Turn-aware prediction of the 5 readings (see the module docstring); ``[*B, 5, N, 1]``.
+
+    ``control [*B, 5, 2]`` = (turn rad, speed px) of the step. Noise per radar: ``N(0, process^2 +
+    turn^2)`` with the turn term on turning steps only (``process_sigma``, ``turn_sigma``: ``[5]``).
+    """
+
+    def __init__(self, angles: Tensor, max_length: float, process_sigma: float, turn_sigma: float):
+        super().__init__()
+        self.register_buffer("angles", angles.clone())
+        self.max_length = float(max_length)
+        n = angles.numel()
+        self.register_buffer("process_sigma", torch.as_tensor(process_sigma, dtype=torch.float32).expand(n).clone())
+        self.register_buffer("turn_sigma", torch.as_tensor(turn_sigma, dtype=torch.float32).expand(n).clone())
+        self.state_dim = 1
+
+    def mean(self, particles: Tensor, control: Tensor) -> Tensor:
+        d = particles[..., 0]                                    # [*B, 5, N]
+        alpha = self.angles.to(d.dtype)                          # [5]
+        m = d.mean(-1)                                           # [*B, 5]: the local map
+        hx, hy = m * alpha.cos(), m * alpha.sin()                # hit points of the means, car frame
+        # wall direction per ray: right pair (0, 1), left pair (3, 4); the front ray: a facing wall
+        tx = torch.stack([hx[..., 1] - hx[..., 0], hx[..., 1] - hx[..., 0], -alpha[2].sin().expand_as(hx[..., 2]),
+                          hx[..., 4] - hx[..., 3], hx[..., 4] - hx[..., 3]], -1)
+        ty = torch.stack([hy[..., 1] - hy[..., 0], hy[..., 1] - hy[..., 0], alpha[2].cos().expand_as(hy[..., 2]),
+                          hy[..., 4] - hy[..., 3], hy[..., 4] - hy[..., 3]], -1)
+        far = (m >= self.max_length - 1.0)
+        pair_far = torch.stack([far[..., 0] | far[..., 1]] * 2 + [far[..., 2]] + [far[..., 3] | far[..., 4]] * 2, -1)
+        degenerate = (tx.square() + ty.square() < 1.0) | pair_far
+        # fall back to a wall facing the ray
+        tx = torch.where(degenerate, -alpha.sin(), tx)
+        ty = torch.where(degenerate, alpha.cos(), ty)
+        turn, v = control[..., 0:1], control[..., 1:2]           # [*B, 5, 1]
+        ox, oy = v * turn.cos(), v * turn.sin()                  # new origin (turn, then move)
+        rx, ry = (alpha.unsqueeze(-1) + turn).cos(), (alpha.unsqueeze(-1) + turn).sin()
+        px, py = d * alpha.cos().unsqueeze(-1), d * alpha.sin().unsqueeze(-1)
+        tx, ty = tx.unsqueeze(-1), ty.unsqueeze(-1)
+        den = rx * ty - ry * tx
+        num = (px - ox) * ty - (py - oy) * tx
+        ok = den.abs() > 1e-3 * (tx.square() + ty.square()).sqrt()
+        s = torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), torch.full_like(d, self.max_length))
+        s = torch.where(s < 0, torch.full_like(s, self.max_length), s)
+        return s.clamp(0.0, self.max_length).unsqueeze(-1)
+
+    def sample(self, particles: Tensor, control: Tensor, generator=None) -> Tensor:
+        mean = self.mean(particles, control)
+        turning = (control[..., 0:1] != 0).unsqueeze(-1).to(mean.dtype)     # [*B, 5, 1, 1]
+        p2 = self.process_sigma.to(mean.dtype).square()[:, None, None]
+        t2 = self.turn_sigma.to(mean.dtype).square()[:, None, None]
+        sigma = (p2 + turning * t2).sqrt()
+        eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        return mean + sigma * eps
+
+
+class RadarFilterModel(StateSpaceModel, _CarControl):
+    """One PF per radar (model ``batch_shape (5,)``, D = 1): the paper's filter, turn-aware."""
+
+    def __init__(self, env: CarEnv):
+        fcfg = _cfg()["filter"]["radar"]
+        sigma = _observation_sigma(fcfg, env)
+        StateSpaceModel.__init__(
+            self,
+            prior=ReadingPrior(sigma, env.max_length),
+            dynamics=LocalWallDynamics(env.radar_angles.cpu(), env.max_length, fcfg["process_sigma"],
+                                       fcfg["turn_sigma"]),
+            observation=GaussianObservation(lambda s: s, 1, sigma),
+            observation_key="observation", batch_shape=(5,))
+        self._setup_control(env)
+        self.num_particles = int(fcfg["num_particles"])
+
+    def measurement(self, tensordict) -> Tensor:
+        return tensordict.get("observation").unsqueeze(-1)
+
+    def control(self, tensordict) -> Tensor:
+        u = self.car_control(tensordict)                      # [*B, 2]
+        return u.unsqueeze(-2).expand(*u.shape[:-1], 5, 2)
+
+    def output(self, estimate: Tensor) -> Tensor:
+        return estimate.squeeze(-1)
+
+
+class RayCastObservation(nn.Module):
+    """``log p(z | pose)``: the 5 readings against rays cast from each particle on the known map,
+    each ``(1 - w) N(z; ray, sigma^2) + w U(0, max_length)``."""
+
+    def __init__(self, env: CarEnv, sigma: float, outlier_weight: float):
+        super().__init__()
+        self.track, self.angles, self.max_length = env.track, env.radar_angles, env.max_length
+        self.sigma, self.outlier = float(sigma), float(outlier_weight)
+        if not 0.0 <= self.outlier < 1.0:
+            raise ValueError(f"outlier_weight must be in [0, 1), got {outlier_weight!r}")
+        self.obs_dim = 5
+
+    def predict(self, particles: Tensor) -> Tensor:
+        a = particles[..., 2:3] + self.angles.to(particles.device, particles.dtype)
+        return self.track.cast(particles[..., 0:1], particles[..., 1:2], a, self.max_length)
+
+    def log_likelihood(self, observation: Tensor, particles: Tensor) -> Tensor:
+        r = (observation.unsqueeze(-2) - self.predict(particles)) / self.sigma
+        log_g = -0.5 * r.square() - math.log(self.sigma * math.sqrt(2 * math.pi)) + math.log1p(-self.outlier)
+        if self.outlier > 0:
+            log_g = torch.logaddexp(log_g, torch.full_like(log_g, math.log(self.outlier / self.max_length)))
+        return log_g.sum(-1)
+
+
+class PoseFilterModel(StateSpaceModel, _CarControl):
+    """Monte Carlo localisation over (x, y, heading rad) on the known map (D = 3)."""
+
+    def __init__(self, env: CarEnv):
+        fcfg = _cfg()["filter"]["pose"]
+        mean = [env.start[0], env.start[1], math.radians(env.start_heading)]
+        prior = GaussianPrior(mean, [fcfg["prior_sigma_xy"], fcfg["prior_sigma_xy"],
+                                     math.radians(fcfg["prior_sigma_heading"])])
+        dynamics = AdditiveGaussianDynamics(self._move, 3, [fcfg["process_sigma_xy"], fcfg["process_sigma_xy"],
+                                                            math.radians(fcfg["process_sigma_heading"])])
+        observation = RayCastObservation(env, _observation_sigma(fcfg, env), fcfg["outlier_weight"])
+        StateSpaceModel.__init__(self, prior, dynamics, observation, observation_key="observation")
+        self._setup_control(env)
+        self.num_particles = int(fcfg["num_particles"])
+
+    @staticmethod
+    def _move(p: Tensor, u: Tensor) -> Tensor:
+        turn, v = u[..., None, 0], u[..., None, 1]
+        h = wrap_angle(p[..., 2] + turn)
+        return torch.stack([p[..., 0] + v * h.cos(), p[..., 1] - v * h.sin(), h], -1)
+
+    def estimate(self, particles: Tensor, weights: Tensor) -> Tensor:
+        xy = (weights.unsqueeze(-1) * particles[..., :2]).sum(-2)
+        h = torch.atan2((weights * particles[..., 2].sin()).sum(-1), (weights * particles[..., 2].cos()).sum(-1))
+        return torch.cat([xy, h.unsqueeze(-1)], -1)
+
+    def control(self, tensordict) -> Tensor:
+        return self.car_control(tensordict)
+
+    def output(self, estimate: Tensor) -> Tensor:
+        return self.observation.predict(estimate.unsqueeze(-2)).squeeze(-2)
+
+
+# ----------------------------------------------------------------------------------------------
+# A scripted driver (tests, benchmarks, filter evaluation) and drawing
+# ----------------------------------------------------------------------------------------------
+def centering_policy(td: TensorDictBase, key: str = "true_radar", target_speed: float | None = None) -> Tensor:
+    """A hand-written driver: steer toward the side with more room, hold ``target_speed``.
+
+    Reads ``key`` (default the true radar: it is a driver for producing trajectories, not an agent).
+    Returns action indices ``[B]``.
+    """
+    r = td.get(key)
+    target = _cfg()["car"]["start_speed"] if target_speed is None else target_speed
+    left, right = r[..., 3] + r[..., 4], r[..., 0] + r[..., 1]
+    bias = left - right
+    speed = td.get("speed")[..., 0]
+    straight = bias.abs() < 0.15 * (left + right)
+    # no action keeps the speed: on straights alternate between target and target + 2
+    hold = torch.where(speed <= target, FASTER, SLOWER)
+    return torch.where(straight, hold, torch.where(bias > 0, LEFT, RIGHT)).long()
+
+
+class CenteringPolicy(TensorDictModuleBase):
+    """:func:`centering_policy` as a TensorDict module (``env.rollout(T, policy=CenteringPolicy())``)."""
+
+    def __init__(self, key: str = "true_radar", target_speed: float | None = None):
+        super().__init__()
+        self.key, self.target_speed = key, target_speed
+        self.in_keys, self.out_keys = [key, "speed"], ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.set("action", centering_policy(tensordict, self.key, self.target_speed))
+
+
+def plot_track(track: Track, trajectories=None, path="track.png", title: str | None = None,
+               labels: Sequence[str] | None = None) -> Path:
+    """Draw ``track`` (road, centre line, checkpoints, start) and car ``trajectories`` to a PNG.
+
+    ``trajectories``: a tensor/array ``[B, T, >=2]`` or ``[T, >=2]`` of (x, y, ...) (e.g. the
+    ``pose`` key of a rollout), or a list of ``[T, >=2]`` arrays. Returns the path.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 7 * track.height / track.width))
+    ax.imshow(~track.border.cpu().numpy(), cmap="gray", vmin=-1, vmax=1.5, interpolation="nearest")
+    c = track.centerline.cpu().numpy()
+    ax.plot(np.r_[c[:, 0], c[:1, 0]], np.r_[c[:, 1], c[:1, 1]], "--", color="0.5", lw=0.6)
+    k = track.checkpoints.cpu().numpy()
+    ax.plot(k[:, 0], k[:, 1], "o", color="tab:blue", ms=3, label="checkpoints")
+    ax.plot(*track.start, "*", color="tab:green", ms=10, label="start")
+    if trajectories is not None:
+        if isinstance(trajectories, (Tensor, np.ndarray)):
+            arr = trajectories.detach().cpu().numpy() if isinstance(trajectories, Tensor) else trajectories
+            trajectories = [arr] if arr.ndim == 2 else list(arr)
+        for i, tr in enumerate(trajectories):
+            tr = tr.detach().cpu().numpy() if isinstance(tr, Tensor) else np.asarray(tr)
+            label = labels[i] if labels is not None and i < len(labels) else None
+            ax.plot(tr[:, 0], tr[:, 1], lw=1.0, label=label)
+            ax.plot(tr[-1, 0], tr[-1, 1], "x", color="k", ms=4)
+    ax.set_title(title or track.name)
+    ax.set_xlim(0, track.width)
+    ax.set_ylim(track.height, 0)
+    ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
