@@ -75,6 +75,29 @@ def _randn(shape, like: Tensor, generator: torch.Generator | None) -> Tensor:
     return torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
 
 
+def particle_layout(shape: Sequence[int], like: Tensor, generator: torch.Generator | None = None,
+                    noise: bool = True) -> Tensor:
+    """A ``[*B, N, D]`` tensor stored particle-last (``[*B, D, N]`` in memory): standard normals, or
+    uninitialised when ``noise=False``.
+
+    The filter keeps clouds in this layout: reductions over particles and per-dimension
+    likelihoods then run along contiguous memory, and the resampling gather is a row gather.
+    """
+    *batch, n, d = shape
+    if noise:
+        t = torch.randn((*batch, d, n), generator=generator, device=like.device, dtype=like.dtype)
+    else:
+        t = torch.empty((*batch, d, n), device=like.device, dtype=like.dtype)
+    return t.transpose(-1, -2)
+
+
+def randn_like_layout(t: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """Standard normals with ``t``'s shape *and memory layout* (so ``t + noise`` is one dense pass)."""
+    if t.dim() >= 2 and not t.is_contiguous() and t.transpose(-1, -2).is_contiguous():
+        return particle_layout(t.shape, t, generator)
+    return _randn(t.shape, t, generator)
+
+
 def gaussian_log_prob(residual: Tensor, sigma: Tensor) -> Tensor:
     """Sum over the last dim of independent ``N(0, sigma^2)`` log-densities of ``residual``."""
     d = residual.shape[-1]
@@ -100,8 +123,10 @@ class GaussianPrior(nn.Module):
     def sample(self, shape: Sequence[int], generator: torch.Generator | None = None,
                observation: Tensor | None = None) -> Tensor:
         """Draw ``[*shape, D]`` prior particles (``observation`` is ignored by this prior)."""
-        eps = _randn((*shape, self.state_dim), self.mean, generator)
-        return self.mean + self.scale() * eps
+        shape = (*shape, self.state_dim)
+        eps = particle_layout(shape, self.mean, generator) if len(shape) >= 2 else _randn(shape, self.mean,
+                                                                                           generator)
+        return torch.addcmul(self.mean, self.scale().to(eps.dtype), eps)
 
     def covariance(self) -> Tensor:
         return torch.diag_embed(self.scale().expand(self.state_dim) ** 2)
@@ -131,7 +156,8 @@ class AdditiveGaussianDynamics(nn.Module):
     def sample(self, particles: Tensor, control: Tensor | None,
                generator: torch.Generator | None = None) -> Tensor:
         mean = self.mean(particles, control)
-        return mean + self.scale().to(mean.dtype) * _randn(mean.shape, mean, generator)
+        # One fused pass; the noise follows the particles' memory layout (see particle_layout).
+        return torch.addcmul(mean, self.scale().to(mean.dtype), randn_like_layout(mean, generator))
 
     def covariance(self) -> Tensor:
         return torch.diag_embed(self.scale().expand(self.state_dim) ** 2)
@@ -237,13 +263,26 @@ class LinearGaussianObservation(GaussianObservation):
             raise ValueError(f"observation must have last dim {self.obs_dim}, got shape "
                              f"{tuple(observation.shape)}")
         # Identity H: sum the squared residual dimension by dimension (faster than a reduction
-        # over a tiny inner axis).
+        # over a tiny inner axis; each particles[..., k] is contiguous in the filter's layout).
         sigma = self.scale().to(particles.dtype).expand(self.obs_dim)
+        const = -sigma.log().sum() - 0.5 * self.obs_dim * LOG_2PI
+        if torch.is_grad_enabled() and sigma.requires_grad:
+            acc = None
+            for k in range(self.obs_dim):
+                t = ((particles[..., k] - observation[..., k, None]) / sigma[k]) ** 2
+                acc = t if acc is None else acc + t
+            return -0.5 * acc + const
+        # No gradient to the scale: plain floats let each dimension be a subtract and one fused
+        # multiply-add (2 passes per dimension instead of 4).
+        coef = (-0.5 / sigma.double() ** 2).tolist()
         acc = None
         for k in range(self.obs_dim):
-            t = ((particles[..., k] - observation[..., k, None]) / sigma[k]) ** 2
-            acc = t if acc is None else acc + t
-        return -0.5 * acc - sigma.log().sum() - 0.5 * self.obs_dim * LOG_2PI
+            r = particles[..., k] - observation[..., k, None]
+            if acc is None:
+                acc = torch.addcmul(const.to(r.dtype), r, r, value=coef[k])
+            else:
+                acc.addcmul_(r, r, value=coef[k])
+        return acc
 
     def jacobian(self, states: Tensor) -> Tensor:
         return self.matrix.expand(*states.shape[:-1], *self.matrix.shape)
@@ -268,6 +307,20 @@ class RangeBearingObservation(GaussianObservation):
 
     def residual(self, z: Tensor, z_hat: Tensor) -> Tensor:
         return torch.stack([z[..., 0] - z_hat[..., 0], wrap_angle(z[..., 1] - z_hat[..., 1])], dim=-1)
+
+    def log_likelihood(self, observation: Tensor, particles: Tensor) -> Tensor:
+        """As :meth:`GaussianObservation.log_likelihood`, component by component (no ``[*B, N, 2]``
+        intermediates, no reduction over a tiny axis): range residual, then wrapped bearing residual."""
+        if observation.shape[-1] != 2:
+            raise ValueError(f"range-bearing observation must have last dim 2, got shape "
+                             f"{tuple(observation.shape)}")
+        sigma = self.scale().to(particles.dtype)
+        site = self.site.to(particles.dtype)
+        dx = particles[..., 0] - site[0]
+        dy = particles[..., 1] - site[1]
+        r_range = (observation[..., 0, None] - torch.hypot(dx, dy)) / sigma[0]
+        r_bearing = wrap_angle(observation[..., 1, None] - torch.atan2(dy, dx)) / sigma[1]
+        return -0.5 * (r_range.square() + r_bearing.square()) - sigma.log().sum() - LOG_2PI
 
     def invert(self, z: Tensor) -> Tensor:
         """The naive position ``site + r (cos b, sin b)`` of a reading ``[..., 2]``."""
@@ -333,7 +386,8 @@ class StateSpaceModel(nn.Module):
 
         Override for states with angles (a circular mean).
         """
-        return (weights.unsqueeze(-1) * particles).sum(-2)
+        # A batched [1, N] @ [N, D] product: one pass over the particles whatever their layout.
+        return (weights.unsqueeze(-2).to(particles.dtype) @ particles).squeeze(-2)
 
     # -- the hooks the transform calls -----------------------------------------------------------
     def measurement(self, tensordict) -> Tensor:

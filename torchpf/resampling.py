@@ -13,8 +13,11 @@ log-weight ``-inf``) resample uniformly rather than failing.
 
 The O(N) schemes count how many of the sorted points fall in each particle's CDF interval and
 expand the counts into indices with a scatter and a cumulative sum (no ``searchsorted``). The CDF
-is built in float64 with its last entry set to exactly 1, so float32 round-off at the top of the
-CDF can never yield index N.
+is built in float64 and the last particle's cumulative count is set to exactly N, so round-off at
+the top of the CDF (float32 ``cumsum[-1] = 0.9999999``) can never yield index N.
+
+Each scheme also has a ``*_from_weights`` form taking non-negative linear weights (unnormalised),
+which the filter calls with the weights it already holds; :func:`get_from_weights` looks it up.
 """
 
 from __future__ import annotations
@@ -50,44 +53,64 @@ def _weights64(log_weights: Tensor) -> Tensor:
     return normalise(log_weights.detach().double()).exp()
 
 
-def _cdf(log_weights: Tensor) -> Tensor:
-    cdf = torch.cumsum(_weights64(log_weights), dim=-1)
-    cdf[..., -1] = 1.0  # exactly 1: no point can fall beyond the last particle
+def _cdf(weights: Tensor) -> Tensor:
+    """Float64 cumulative sum of non-negative ``weights [*B, N]`` (any float dtype, unnormalised).
+    Rows whose total is not positive and finite are made uniform (they resample uniformly)."""
+    cdf = torch.cumsum(weights.detach(), dim=-1, dtype=torch.float64)
+    total = cdf[..., -1:]
+    bad = ~(total > 0) | ~torch.isfinite(total)
+    if bool(bad.any()):
+        n = weights.shape[-1]
+        ramp = torch.arange(1, n + 1, dtype=torch.float64, device=cdf.device)
+        cdf = torch.where(bad, ramp, cdf)
     return cdf
 
 
 def _indices_from_counts_end(ends: Tensor) -> Tensor:
-    """Ancestors from per-particle cumulative counts ``ends [*B, N]`` (``ends[..., -1] == N``).
+    """Ancestors from per-particle cumulative counts ``ends [*B, N]`` (non-decreasing up to
+    round-off, values in ``[0, N + 1]``, ``ends[..., -1] == N``).
 
-    Particle ``j`` fills slots ``[ends[j-1], ends[j])``. A 1 is scattered at each interval end and a
-    cumulative sum turns the markers into indices.
+    Particle ``j`` fills slots ``[ends[j-1], ends[j])``: slot ``i`` gets ``#{j : ends[j] <= i}``.
+    A 1 is scattered at each interval end and a cumulative sum turns the markers into indices.
+    Since ``ends[..., -1] == N > i`` for every slot, no index can reach N.
     """
     n = ends.shape[-1]
-    marks = torch.zeros(*ends.shape[:-1], n + 1, dtype=torch.long, device=ends.device)
-    marks.scatter_add_(-1, ends.clamp(0, n), torch.ones_like(ends))
-    return torch.cumsum(marks[..., :n], dim=-1).clamp_(max=n - 1)
+    marks = torch.zeros(*ends.shape[:-1], n + 2, dtype=torch.long, device=ends.device)
+    marks.scatter_add_(-1, ends, torch.ones(1, dtype=torch.long, device=ends.device).expand_as(ends))
+    return torch.cumsum(marks[..., :n], dim=-1)
 
 
 def _uniform(shape, device, generator) -> Tensor:
     return torch.rand(shape, generator=generator, device=device, dtype=torch.float64)
 
 
-def systematic(log_weights: Tensor, generator: torch.Generator | None = None) -> Tensor:
-    """Systematic resampling: ``[*B, N]`` log-weights -> ``[*B, N]`` ancestor indices."""
-    n = log_weights.shape[-1]
-    u = _uniform((*log_weights.shape[:-1], 1), log_weights.device, generator)
-    # points (i + u)/N below cdf_j: i < N cdf_j - u  =>  count = ceil(N cdf_j - u), clipped.
-    ends = torch.ceil(n * _cdf(log_weights) - u).clamp_(0, n).long()
+# The systematic offset is drawn in [0, 1) and used as v = (1 - u) * (1 - 2^-53), in (0, 1): a
+# particle whose cumulative weight is 0 then gets floor(0 + v) = 0 copies, exactly.
+_BELOW_ONE = 1.0 - 2.0**-53
+
+
+def systematic_from_weights(weights: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """Systematic resampling from non-negative (unnormalised) linear ``weights [*B, N]``.
+
+    Points ``(i + u) / N``; particle ``j`` receives ``#points in [c_{j-1}, c_j)`` with ``c`` the float64
+    CDF, i.e. ``floor(N c_j + 1 - u) - floor(N c_{j-1} + 1 - u)`` copies (the ``floor`` is the
+    truncating cast, values being positive). O(N) per row.
+    """
+    n = weights.shape[-1]
+    cdf = _cdf(weights)
+    v = (1.0 - _uniform((*weights.shape[:-1], 1), weights.device, generator)) * _BELOW_ONE
+    ends = torch.addcdiv(v, cdf, cdf[..., -1:], value=float(n)).long()
     ends[..., -1] = n
     return _indices_from_counts_end(ends)
 
 
-def stratified(log_weights: Tensor, generator: torch.Generator | None = None) -> Tensor:
-    """Stratified resampling: ``[*B, N]`` log-weights -> ``[*B, N]`` ancestor indices."""
-    n = log_weights.shape[-1]
-    u = _uniform(log_weights.shape, log_weights.device, generator)
-    scaled = n * _cdf(log_weights)
-    # points below cdf_j: all k strata below floor(N cdf_j), plus stratum k's if (k + u_k) < N cdf_j.
+def stratified_from_weights(weights: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """Stratified resampling from non-negative (unnormalised) linear ``weights [*B, N]``."""
+    n = weights.shape[-1]
+    u = _uniform(weights.shape, weights.device, generator)
+    cdf = _cdf(weights)
+    scaled = cdf * (float(n) / cdf[..., -1:])
+    # points below N c_j: all k strata below floor(N c_j), plus stratum k's if (k + u_k) < N c_j.
     k = torch.floor(scaled).clamp_(0, n - 1).long()
     extra = (k.double() + u.gather(-1, k)) < scaled
     ends = (k + extra.long()).clamp_(0, n)
@@ -96,33 +119,63 @@ def stratified(log_weights: Tensor, generator: torch.Generator | None = None) ->
 
 
 def _multinomial_draws(weights: Tensor, num: int, generator) -> Tensor:
-    flat = weights.reshape(-1, weights.shape[-1])
-    empty = flat.sum(-1, keepdim=True) <= 0
+    flat = weights.detach().reshape(-1, weights.shape[-1])
+    total = flat.sum(-1, keepdim=True)
+    empty = ~(total > 0) | ~torch.isfinite(total)
     flat = torch.where(empty, torch.ones_like(flat), flat)
     idx = torch.multinomial(flat, num, replacement=True, generator=generator)
     return idx.reshape(*weights.shape[:-1], num)
 
 
+def multinomial_from_weights(weights: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """Multinomial resampling from non-negative (unnormalised) linear ``weights [*B, N]``."""
+    return _multinomial_draws(weights, weights.shape[-1], generator)
+
+
+def residual_from_weights(weights: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """Residual resampling from non-negative (unnormalised) linear ``weights [*B, N]``."""
+    n = weights.shape[-1]
+    w = weights.detach().double()
+    total = w.sum(-1, keepdim=True)
+    bad = ~(total > 0) | ~torch.isfinite(total)
+    if bool(bad.any()):
+        w = torch.where(bad, torch.ones_like(w), w)
+        total = w.sum(-1, keepdim=True)
+    nw = w * (float(n) / total)
+    floors = torch.floor(nw)
+    det_ends = torch.cumsum(floors.long(), dim=-1)  # deterministic copies fill slots [0, S)
+    num_det = det_ends[..., -1:].clone()
+    det_ends[..., -1] = n  # slots past S are filled below; keeps the index expansion in range
+    det = _indices_from_counts_end(det_ends)
+    rest = _multinomial_draws(nw - floors, n, generator)
+    slot = torch.arange(n, device=weights.device)
+    return torch.where(slot < num_det, det, rest)
+
+
+def systematic(log_weights: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """Systematic resampling: ``[*B, N]`` log-weights -> ``[*B, N]`` ancestor indices."""
+    return systematic_from_weights(_weights64(log_weights), generator)
+
+
+def stratified(log_weights: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """Stratified resampling: ``[*B, N]`` log-weights -> ``[*B, N]`` ancestor indices."""
+    return stratified_from_weights(_weights64(log_weights), generator)
+
+
 def multinomial(log_weights: Tensor, generator: torch.Generator | None = None) -> Tensor:
     """Multinomial resampling: ``[*B, N]`` log-weights -> ``[*B, N]`` ancestor indices."""
-    return _multinomial_draws(_weights64(log_weights), log_weights.shape[-1], generator)
+    return multinomial_from_weights(_weights64(log_weights), generator)
 
 
 def residual(log_weights: Tensor, generator: torch.Generator | None = None) -> Tensor:
     """Residual resampling: ``[*B, N]`` log-weights -> ``[*B, N]`` ancestor indices."""
-    n = log_weights.shape[-1]
-    nw = n * _weights64(log_weights)
-    floors = torch.floor(nw)
-    det_ends = torch.cumsum(floors.long(), dim=-1)  # deterministic copies fill slots [0, S)
-    num_det = det_ends[..., -1:]
-    det = _indices_from_counts_end(det_ends)
-    rest = _multinomial_draws(nw - floors, n, generator)
-    slot = torch.arange(n, device=log_weights.device)
-    return torch.where(slot < num_det, det, rest)
+    return residual_from_weights(_weights64(log_weights), generator)
 
 
 _FUNCTIONS = {"systematic": systematic, "stratified": stratified, "multinomial": multinomial,
               "residual": residual}
+_FROM_WEIGHTS = {"systematic": systematic_from_weights, "stratified": stratified_from_weights,
+                 "multinomial": multinomial_from_weights, "residual": residual_from_weights}
 
 
 def get(name: str):
@@ -131,3 +184,10 @@ def get(name: str):
         return _FUNCTIONS[name]
     except (KeyError, TypeError):
         raise ValueError(f"unknown resampling scheme {name!r}; expected one of {SCHEMES}") from None
+
+
+def get_from_weights(name: str):
+    """The variant of scheme ``name`` that takes non-negative linear weights ``[*B, N]`` (unnormalised)
+    instead of log-weights: what the filter calls with the weights it already holds."""
+    get(name)
+    return _FROM_WEIGHTS[name]

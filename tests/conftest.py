@@ -1,0 +1,51 @@
+"""Shared fixtures for the torchpf tests: the 2-D linear-Gaussian random walk used as the Kalman
+oracle (process 0.07, Cartesian observation 0.05) and a simulator for it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchpf.models import (
+    GaussianPrior,
+    LinearGaussianDynamics,
+    LinearGaussianObservation,
+    StateSpaceModel,
+)
+
+PROCESS_SIGMA = 0.07
+OBS_SIGMA = 0.05
+
+
+def build_random_walk(process_sigma=PROCESS_SIGMA, obs_sigma=OBS_SIGMA, prior_sigma=PROCESS_SIGMA,
+                      learnable_obs=False, dtype=torch.float32):
+    """The 2-D random walk ``s' = s + w``, ``z = s + v``, prior ``N(0, prior_sigma^2 I)``."""
+    model = StateSpaceModel(
+        GaussianPrior(torch.zeros(2), prior_sigma),
+        LinearGaussianDynamics(2, process_sigma),
+        LinearGaussianObservation(2, obs_sigma, learnable=learnable_obs),
+    )
+    return model.to(dtype)
+
+
+def simulate_random_walk(steps, batch, generator, process_sigma=PROCESS_SIGMA, obs_sigma=OBS_SIGMA,
+                         prior_sigma=PROCESS_SIGMA, dtype=torch.float32):
+    """``(states [T, B, 2], observations [T, B, 2])`` drawn from :func:`build_random_walk`'s model."""
+    x = prior_sigma * torch.randn(batch, 2, generator=generator, dtype=dtype)
+    xs, zs = [], []
+    for t in range(steps):
+        if t:
+            x = x + process_sigma * torch.randn(batch, 2, generator=generator, dtype=dtype)
+        xs.append(x)
+        zs.append(x + obs_sigma * torch.randn(batch, 2, generator=generator, dtype=dtype))
+    return torch.stack(xs), torch.stack(zs)
+
+
+@pytest.fixture
+def random_walk():
+    return build_random_walk
+
+
+@pytest.fixture
+def simulate():
+    return simulate_random_walk

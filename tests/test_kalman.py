@@ -1,0 +1,107 @@
+"""The Kalman filter reference and the EKF on the radar model (torchpf.kalman; issue 2)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchpf import KalmanFilter
+from torchpf.models import GaussianPrior, LinearGaussianDynamics, RangeBearingObservation, StateSpaceModel
+
+
+def _gen(seed):
+    return torch.Generator().manual_seed(seed)
+
+
+def test_kalman_evidence_equals_the_joint_gaussian_density(random_walk, simulate):
+    # z_1..T of the random walk are jointly Gaussian: Cov(z_s, z_t) = (P0 + min(s, t) Q) I + R I [s = t].
+    p0, q, r = 0.07**2, 0.07**2, 0.05**2
+    model = random_walk(dtype=torch.float64)
+    _, obs = simulate(6, 3, _gen(0), dtype=torch.float64)
+    _, state = KalmanFilter(model).run(obs)
+    t = torch.arange(6, dtype=torch.float64)
+    cov_t = p0 + q * torch.minimum(t[:, None], t[None, :]) + r * torch.eye(6, dtype=torch.float64)
+    for row in range(3):
+        exact = sum(torch.distributions.MultivariateNormal(torch.zeros(6, dtype=torch.float64), cov_t)
+                    .log_prob(obs[:, row, k]) for k in range(2))
+        assert float(state.log_evidence[row]) == pytest.approx(float(exact), abs=1e-6)  # sigmas stored in float32
+
+
+def test_kalman_batched_equals_row_by_row_and_reset_keeps_other_rows(random_walk, simulate):
+    model = random_walk(dtype=torch.float64)
+    _, obs = simulate(10, 4, _gen(1), dtype=torch.float64)
+    kf = KalmanFilter(model)
+    means, state = kf.run(obs)
+    for row in range(4):
+        m, s = kf.run(obs[:, row : row + 1])
+        assert torch.allclose(m[:, 0], means[:, row]) and torch.allclose(s.cov[0], state.cov[row])
+    mask = torch.tensor([True, False, False, True])
+    after = kf.reset(state, mask, observation=obs[0])
+    for old, new in zip(state, after):
+        assert torch.equal(old[~mask], new[~mask])
+    assert torch.allclose(after.mean[mask], means[0, mask])
+
+
+def test_kalman_skips_a_nan_observation_and_counts_it(random_walk, simulate):
+    model = random_walk()
+    _, obs = simulate(6, 2, _gen(2))
+    obs = obs.clone()
+    obs[3, 0, 1] = math.nan
+    means, state = KalmanFilter(model).run(obs)
+    assert torch.isfinite(means).all() and torch.isfinite(state.log_evidence).all()
+    assert state.collapses.tolist() == [1, 0]
+
+
+def test_kalman_gradient_is_autograd_through_the_filter(random_walk, simulate):
+    model = random_walk(learnable_obs=True, dtype=torch.float64)
+    _, obs = simulate(8, 2, _gen(3), dtype=torch.float64)
+    param = model.observation.scale.log
+    _, state = KalmanFilter(model).run(obs)
+    state.log_evidence.sum().backward()
+    eps = 1e-6
+    with torch.no_grad():
+        param += eps
+        up = KalmanFilter(model).run(obs)[1].log_evidence.sum()
+        param -= 2 * eps
+        down = KalmanFilter(model).run(obs)[1].log_evidence.sum()
+        param += eps
+    assert float(param.grad) == pytest.approx(float((up - down) / (2 * eps)), rel=1e-5)
+
+
+def test_ekf_tracks_on_the_radar_model():
+    start = torch.tensor([6.0, 6.0])
+    model = StateSpaceModel(GaussianPrior(start, 0.07), LinearGaussianDynamics(2, 0.07),
+                            RangeBearingObservation(0.07, 0.05))
+    g = _gen(4)
+    b, steps = 64, 40
+    x = start + 0.07 * torch.randn(b, 2, generator=g)
+    xs, zs = [], []
+    for t in range(steps):
+        if t:
+            x = x + 0.07 * torch.randn(b, 2, generator=g)
+        xs.append(x)
+        zs.append(model.observation.sample(x, generator=g))
+    states, obs = torch.stack(xs), torch.stack(zs)
+    means, state = KalmanFilter(model).run(obs)
+    rmse = lambda m: float(((m - states) ** 2).sum(-1).mean().sqrt())  # noqa: E731
+    naive = model.observation.invert(obs)
+    assert rmse(means) < 0.6 * rmse(naive), (rmse(means), rmse(naive))
+    assert int(state.collapses.sum()) == 0 and torch.isfinite(state.log_evidence).all()
+
+
+def test_ekf_handles_bearings_across_pi():
+    # a target moving along the negative x-axis, so its true bearing flips between +pi and -pi
+    start = torch.tensor([-5.0, 0.0])
+    model = StateSpaceModel(GaussianPrior(start, 0.07), LinearGaussianDynamics(2, 0.07),
+                            RangeBearingObservation(0.07, 0.05))
+    g = _gen(5)
+    x = start.expand(16, 2)
+    xs, zs = [], []
+    for _ in range(25):
+        x = x + 0.07 * torch.randn(16, 2, generator=g)
+        xs.append(x)
+        zs.append(model.observation.sample(x, generator=g))
+    means, _ = KalmanFilter(model).run(torch.stack(zs))
+    assert float(((means - torch.stack(xs)) ** 2).sum(-1).mean().sqrt()) < 0.2
