@@ -21,8 +21,8 @@ nearest of the 51 x 51 grid points over the domain (spacing 0.24); ``--node-inde
 Choices where the paper is silent (all config values):
 
 * Batching: ``num_envs`` episodes run at once in one batched env; a finished episode's row is reset at
-  once (:func:`step_and_reset`: a partial reset through the ``_reset`` mask, the filter re-initialises
-  only those rows). Every finished episode counts toward ``episodes``; the run stops at the step where
+  once (``env.step_and_maybe_reset``: a partial reset through the ``_reset`` mask, the filter
+  re-initialises only those rows). Every finished episode counts toward ``episodes``; the run stops at the step where
   the count is reached, the episodes that finished in that step beyond the count and the unfinished
   ones are dropped (env order decides which finished episodes are kept).
 * Epsilon: ``eps = epsilon_start * (epsilon_end / epsilon_start) ** (finished / episodes)``, exponential
@@ -259,24 +259,6 @@ def make_env(cfg: dict, num_envs: int, seed: int):
     return TransformedEnv(base, transform)
 
 
-def step_and_reset(env, td):
-    """``env.step(td)``, then a partial reset of the rows that are done; returns ``(next, root)``.
-
-    ``next`` is the step's output (reward, done, the terminal observation), ``root`` the tensordict to act
-    on at the next step. Like ``env.step_and_maybe_reset``, but the reset receives the carried tensordict
-    with its ``_reset`` mask, so the filter transform sees its state and re-initialises only the rows that
-    reset (``maybe_reset`` passes the mask alone: the transform then draws a fresh cloud for every row and
-    TorchRL throws the rows that did not reset away, which doubled the cost of a filter step).
-    """
-    nxt = env.step(td).get("next")
-    root = nxt.copy()
-    done = nxt["done"]
-    if bool(done.any()):
-        root.set("_reset", done.clone())
-        root = env.reset(root)
-    return nxt, root
-
-
 def _base(env) -> GridNavEnv:
     return getattr(env, "base_env", env)
 
@@ -425,7 +407,8 @@ def train(cfg: dict, out: Path, resume: bool = False, stop_after: int | None = N
             random_a = torch.randint(num_actions, (B,), generator=agent_gen, device=device)
             a = torch.where(explore, random_a, q_flat[s].argmax(-1))
             td["action"] = a
-            nxt, td_next = step_and_reset(env, td)
+            stepped, td_next = env.step_and_maybe_reset(td)
+            nxt = stepped["next"]
             r = nxt["reward"].squeeze(-1)
             s_next = state_index(nxt["observation"], nxt["target_index"], env, cfg)
             q_update(q_flat, s, a, r, s_next, nxt["terminated"].squeeze(-1), cfg["alpha"], cfg["gamma"])
