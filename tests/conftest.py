@@ -13,6 +13,10 @@ from torchpf.models import (
     StateSpaceModel,
 )
 
+# The suite is many small tensor ops: one intra-op thread is faster for them on 2 cores, and it
+# keeps the run steady when anything else shares the machine (2 threads then slowed ops 5-100x here).
+torch.set_num_threads(1)
+
 PROCESS_SIGMA = 0.07
 OBS_SIGMA = 0.05
 
