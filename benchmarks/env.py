@@ -45,18 +45,21 @@ def torchrl_step_time(env, steps: int) -> float:
 
 
 def bare_filter_step_time(env: GridNavEnv, num_particles: int, steps: int) -> float:
-    """A ``ParticleFilter.step`` + estimate of the env's model, with no TorchRL around it."""
+    """A ``ParticleFilter.step`` + estimate of the env's model, with no TorchRL around it, on readings of
+    a simulated random walk under the same dynamics and sensor (no domain walls, no resets)."""
     model = env.state_space_model()
     pf = ParticleFilter(model, num_particles=num_particles)
     gen = torch.Generator(device=env.device).manual_seed(0)
-    td = env.reset()
-    state = {"s": pf.init(env.batch_size, observation=model.measurement(td), generator=gen)}
-    n_act = env.num_actions
-    z = model.measurement(td)
+    B = env.batch_size
+    truth = model.prior.sample(B, generator=gen)
+    state = {"s": pf.init(B, observation=model.observation.sample(truth, generator=gen), generator=gen),
+             "x": truth}
 
     def one():
-        action = torch.randint(n_act, env.batch_size, generator=gen, device=env.device)
+        action = torch.randint(env.num_actions, B, generator=gen, device=env.device)
         control = model.displacements[action]
+        state["x"] = model.dynamics.sample(state["x"], control, generator=gen)
+        z = model.observation.sample(state["x"], generator=gen)
         state["s"] = pf.step(state["s"], z, control, generator=gen)
         pf.estimate(state["s"])
 

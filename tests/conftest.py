@@ -10,6 +10,7 @@ from torchpf.models import (
     GaussianPrior,
     LinearGaussianDynamics,
     LinearGaussianObservation,
+    RangeBearingObservation,
     StateSpaceModel,
 )
 
@@ -43,6 +44,22 @@ def simulate_random_walk(steps, batch, generator, process_sigma=PROCESS_SIGMA, o
         xs.append(x)
         zs.append(x + obs_sigma * torch.randn(batch, 2, generator=generator, dtype=dtype))
     return torch.stack(xs), torch.stack(zs)
+
+
+def simulate_radar_track(steps, batch, generator, start=(6.0, 6.0)):
+    """``(model, states [T, B, 2], readings [T, B, 2])``: a 2-D random walk from ``start`` (process 0.07)
+    seen by the range-bearing radar at the origin (range 0.07, bearing 0.05 rad)."""
+    start = torch.tensor(start)
+    model = StateSpaceModel(GaussianPrior(start, PROCESS_SIGMA), LinearGaussianDynamics(2, PROCESS_SIGMA),
+                            RangeBearingObservation(0.07, 0.05))
+    x = start + PROCESS_SIGMA * torch.randn(batch, 2, generator=generator)
+    xs, zs = [], []
+    for t in range(steps):
+        if t:
+            x = x + PROCESS_SIGMA * torch.randn(batch, 2, generator=generator)
+        xs.append(x)
+        zs.append(model.observation.sample(x, generator=generator))
+    return model, torch.stack(xs), torch.stack(zs)
 
 
 @pytest.fixture

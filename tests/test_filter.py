@@ -10,13 +10,11 @@ import math
 
 import pytest
 import torch
+from conftest import simulate_radar_track
 
 from torchpf import KalmanFilter, ParticleFilter
 from torchpf.models import (
-    GaussianPrior,
-    LinearGaussianDynamics,
     RangeBearingObservation,
-    StateSpaceModel,
     wrap_angle,
 )
 
@@ -314,19 +312,7 @@ def test_range_bearing_wraps_the_bearing_residual_across_pi():
 
 
 def test_pf_tracks_on_the_radar_model():
-    start = torch.tensor([6.0, 6.0])
-    model = StateSpaceModel(GaussianPrior(start, 0.07), LinearGaussianDynamics(2, 0.07),
-                            RangeBearingObservation(0.07, 0.05))
-    g = _gen(26)
-    b, steps = 32, 30
-    x = start + 0.07 * torch.randn(b, 2, generator=g)
-    xs, zs = [], []
-    for t in range(steps):
-        if t:
-            x = x + 0.07 * torch.randn(b, 2, generator=g)
-        xs.append(x)
-        zs.append(model.observation.sample(x, generator=g))
-    states, obs = torch.stack(xs), torch.stack(zs)
+    model, states, obs = simulate_radar_track(30, 32, _gen(26))
     with torch.no_grad():
         est, state = ParticleFilter(model, 300).run(obs, generator=_gen(27))
     naive = model.observation.invert(obs)

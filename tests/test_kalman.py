@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from conftest import simulate_radar_track
 
 from torchpf import KalmanFilter
 from torchpf.models import GaussianPrior, LinearGaussianDynamics, RangeBearingObservation, StateSpaceModel
@@ -71,19 +72,7 @@ def test_kalman_gradient_is_autograd_through_the_filter(random_walk, simulate):
 
 
 def test_ekf_tracks_on_the_radar_model():
-    start = torch.tensor([6.0, 6.0])
-    model = StateSpaceModel(GaussianPrior(start, 0.07), LinearGaussianDynamics(2, 0.07),
-                            RangeBearingObservation(0.07, 0.05))
-    g = _gen(4)
-    b, steps = 64, 40
-    x = start + 0.07 * torch.randn(b, 2, generator=g)
-    xs, zs = [], []
-    for t in range(steps):
-        if t:
-            x = x + 0.07 * torch.randn(b, 2, generator=g)
-        xs.append(x)
-        zs.append(model.observation.sample(x, generator=g))
-    states, obs = torch.stack(xs), torch.stack(zs)
+    model, states, obs = simulate_radar_track(40, 64, _gen(4))
     means, state = KalmanFilter(model).run(obs)
     rmse = lambda m: float(((m - states) ** 2).sum(-1).mean().sqrt())  # noqa: E731
     naive = model.observation.invert(obs)

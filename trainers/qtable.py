@@ -71,6 +71,7 @@ from tensordict import TensorDict
 
 import configs
 from envs.grid import OBS_MODELS, GridNavEnv
+from trainers.cli import OneLineParser, positive_int
 
 FILTERS = ("none", "pf", "kf")
 ENV_KEYS = ("obs_model", "obs_sigma", "range_sigma", "bearing_sigma", "process_sigma", "require_all_nodes")
@@ -88,23 +89,6 @@ def default_config() -> dict:
     cfg["env"] = {k: (task[k] if cfg["env"].get(k) is None else cfg["env"][k]) for k in ENV_KEYS}
     cfg["out"] = None
     return cfg
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (no usage block, no traceback)."""
-
-    def error(self, message):
-        raise SystemExit(f"{self.prog}: error: {message}")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
 
 
 def _positive_float(text: str) -> float:
@@ -134,11 +118,11 @@ def _add_training_args(p: argparse.ArgumentParser, d: dict, with_filter: bool = 
         p.add_argument("--filter", choices=FILTERS, default=d["filter"],
                        help=f"the agent's state: raw measurement (none), particle filter (pf) or "
                             f"(extended) Kalman filter (kf) estimate (default {d['filter']})")
-    p.add_argument("--episodes", type=_positive_int, default=d["episodes"],
+    p.add_argument("--episodes", type=positive_int, default=d["episodes"],
                    help=f"finished training episodes (default {d['episodes']})")
-    p.add_argument("--num-envs", type=_positive_int, default=d["num_envs"],
+    p.add_argument("--num-envs", type=positive_int, default=d["num_envs"],
                    help=f"episodes run at once in the batched env (default {d['num_envs']})")
-    p.add_argument("--num-particles", type=_positive_int, default=d["num_particles"],
+    p.add_argument("--num-particles", type=positive_int, default=d["num_particles"],
                    help=f"particles per env with --filter pf (default {d['num_particles']})")
     p.add_argument("--obs-model", choices=OBS_MODELS, default=e["obs_model"],
                    help=f"sensor: radar (range-bearing from the origin) or cartesian (z = s + noise) "
@@ -163,13 +147,13 @@ def _add_training_args(p: argparse.ArgumentParser, d: dict, with_filter: bool = 
     p.add_argument("--epsilon-end", type=_unit_float, default=d["epsilon_end"],
                    help=f"exploration rate reached at the last episode, exponential decay (default "
                         f"{d['epsilon_end']})")
-    p.add_argument("--eval-episodes", type=_positive_int, default=d["eval_episodes"],
+    p.add_argument("--eval-episodes", type=positive_int, default=d["eval_episodes"],
                    help=f"fresh noisy greedy episodes for the final success rate (default {d['eval_episodes']})")
-    p.add_argument("--checkpoint-every", type=_positive_int, default=d["checkpoint_every"],
+    p.add_argument("--checkpoint-every", type=positive_int, default=d["checkpoint_every"],
                    help=f"episodes between checkpoints (default {d['checkpoint_every']})")
-    p.add_argument("--log-every", type=_positive_int, default=d["log_every"],
+    p.add_argument("--log-every", type=positive_int, default=d["log_every"],
                    help=f"episodes between progress lines (default {d['log_every']})")
-    p.add_argument("--threads", type=_positive_int, default=d["threads"],
+    p.add_argument("--threads", type=positive_int, default=d["threads"],
                    help=f"torch CPU threads (default {d['threads']}: the ops are small, and on a shared machine "
                         "OpenMP's thread sync costs more than it gains)")
     p.add_argument("--device", default=d["device"], help=f"torch device, cpu or cuda (default {d['device']})")
@@ -178,7 +162,7 @@ def _add_training_args(p: argparse.ArgumentParser, d: dict, with_filter: bool = 
 
 def build_parser() -> argparse.ArgumentParser:
     d = default_config()
-    p = _Parser(prog="python -m trainers.qtable",
+    p = OneLineParser(prog="python -m trainers.qtable",
                 description="Tabular Q-learning on the grid task with --filter none | pf | kf (paper Sec. "
                             "Q-learning). Sub-commands: 'compare' (the arms side by side, tables and figures) "
                             "and 'sweep' (success rate against noise); see 'python -m trainers.qtable compare "
@@ -189,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", metavar="DIR", default=None,
                    help="continue the run in DIR from its last checkpoint, with its saved config (the other "
                         "training flags are ignored)")
-    p.add_argument("--stop-after", type=_positive_int, default=None, metavar="EPISODES",
+    p.add_argument("--stop-after", type=positive_int, default=None, metavar="EPISODES",
                    help="stop at the first checkpoint at or after this many episodes, as if interrupted "
                         "(for testing --resume)")
     return p
@@ -752,11 +736,11 @@ def comparison_table(arms: dict[str, list[dict]], paper: dict) -> str:
 
 def _group_parser(name: str, description: str) -> argparse.ArgumentParser:
     d = default_config()
-    p = _Parser(prog=f"python -m trainers.qtable {name}", description=description)
+    p = OneLineParser(prog=f"python -m trainers.qtable {name}", description=description)
     _add_training_args(p, d, with_filter=False)
     p.add_argument("--filters", nargs="+", choices=FILTERS, default=d[name]["filters"],
                    help=f"arms to run (default {' '.join(d[name]['filters'])})")
-    p.add_argument("--seeds", type=_positive_int, default=d[name]["seeds"],
+    p.add_argument("--seeds", type=positive_int, default=d[name]["seeds"],
                    help=f"seeds per arm: 0, 1, ... (default {d[name]['seeds']})")
     p.add_argument("--seed", type=int, default=d["seed"], help="first seed (default %(default)s)")
     p.add_argument("--out", default=f"runs/{name}", help="output directory (default %(default)s)")

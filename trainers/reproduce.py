@@ -59,6 +59,8 @@ from pathlib import Path
 
 import numpy as np
 
+from trainers.cli import OneLineParser, positive_int
+
 PROG = "python -m trainers.reproduce"
 STAGES = ("qtable", "sweep", "neat", "dqn")
 CONFIDENCE = 0.95
@@ -105,25 +107,8 @@ SCALES: dict[str, dict] = {
 # ==============================================================================================
 # Command line
 # ==============================================================================================
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (no usage block, no traceback)."""
-
-    def error(self, message):
-        raise SystemExit(f"{PROG}: error: {message}")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Run every experiment of the paper (Q-learning none/kf/pf, the noise "
+    p = OneLineParser(prog=PROG, description="Run every experiment of the paper (Q-learning none/kf/pf, the noise "
                                        "sweep, NEAT with/without filtering with the robustness re-test, the DQN "
                                        "extension) and write OUT/REPORT.md: the tables beside the paper's numbers, "
                                        "the figures, a computed verdict per claim, machine, versions, wall times. "
@@ -132,7 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a few minutes on a laptop CPU (same as --scale quick; not the paper's numbers)")
     p.add_argument("--scale", choices=tuple(SCALES), default=None,
                    help="paper (default), medium (the README headline), quick, tiny (the tests')")
-    p.add_argument("--seeds", type=_positive_int, default=None,
+    p.add_argument("--seeds", type=positive_int, default=None,
                    help="seeds per stage (default: the scale's; paper: each trainer's config)")
     p.add_argument("--seed", type=int, default=0, help="first seed (default %(default)s)")
     p.add_argument("--out", default="results", help="output folder (default %(default)s)")
