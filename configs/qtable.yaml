@@ -19,7 +19,8 @@ grid_points: 51              # the estimate is snapped to the nearest of 51 x 51
 node_index: false            # add the next-node index to the table's state: Q [51, 51, K, A]
 seed: 0
 device: cpu
-threads: 1                   # torch CPU threads: the batched ops are small, OpenMP sync costs more than it gains
+threads: 0                   # torch CPU threads; 0: torch's default (one per core). Measured on an idle 2-core
+                             # machine, PF arm: 25.9 s with 2 threads, 41.3 s with 1; on a loaded machine 1 is steadier
 eval_episodes: 2000          # fresh noisy greedy episodes for the final success rate (>= 1000)
 eval_seed_offset: 1000003    # evaluation seeds = training seeds + this (fresh noise, never the training draws)
 checkpoint_every: 5000       # episodes between checkpoints

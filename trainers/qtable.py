@@ -71,7 +71,7 @@ from tensordict import TensorDict
 
 import configs
 from envs.grid import OBS_MODELS, GridNavEnv
-from trainers.cli import OneLineParser, positive_int
+from trainers.cli import OneLineParser, non_negative_int, positive_int
 
 FILTERS = ("none", "pf", "kf")
 ENV_KEYS = ("obs_model", "obs_sigma", "range_sigma", "bearing_sigma", "process_sigma", "require_all_nodes")
@@ -153,9 +153,9 @@ def _add_training_args(p: argparse.ArgumentParser, d: dict, with_filter: bool = 
                    help=f"episodes between checkpoints (default {d['checkpoint_every']})")
     p.add_argument("--log-every", type=positive_int, default=d["log_every"],
                    help=f"episodes between progress lines (default {d['log_every']})")
-    p.add_argument("--threads", type=positive_int, default=d["threads"],
-                   help=f"torch CPU threads (default {d['threads']}: the ops are small, and on a shared machine "
-                        "OpenMP's thread sync costs more than it gains)")
+    p.add_argument("--threads", type=non_negative_int, metavar="N", default=d["threads"],
+                   help=f"torch CPU threads, 0 for torch's default of one per core (default {d['threads']}; "
+                        "on a machine shared with other jobs 1 is steadier)")
     p.add_argument("--device", default=d["device"], help=f"torch device, cpu or cuda (default {d['device']})")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -354,7 +354,8 @@ def train(cfg: dict, out: Path, resume: bool = False, stop_after: int | None = N
     """Train one arm into ``out``; returns the metrics (``None`` if stopped by ``stop_after``)."""
     # ---- seeding and env set-up
     seed, B, device = int(cfg["seed"]), int(cfg["num_envs"]), torch.device(cfg["device"])
-    torch.set_num_threads(int(cfg["threads"]))
+    if int(cfg["threads"]) > 0:
+        torch.set_num_threads(int(cfg["threads"]))
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)  # noqa: NPY002
     env = make_env(cfg, B, seed)
