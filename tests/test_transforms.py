@@ -154,14 +154,20 @@ def test_radar_pf_beats_raw_by_half():
 
 def test_radar_pf_beats_ekf_when_bearing_noise_is_large():
     # bearing 1.5 rad, range 0.2, process 0.5: the posterior is a bent arc the EKF linearises badly.
-    # Measured with N=2000: raw 7.80, PF 1.36, EKF 1.49.
-    kw = dict(batch=128, obs_model="radar", seed=1, process_sigma=0.5, bearing_sigma=1.5, range_sigma=0.2)
-    out = {}
-    for kind in ("pf", "kf"):
-        env = make(kind, num_particles=2000, **kw)
-        env.set_seed(1)
-        out[kind] = rmse(env.rollout(60, break_when_any_done=False))
-    assert out["pf"] < 0.97 * out["kf"]
+    # Measured (N=2000, B=128, 60 steps, seeds 1-3): PF 1.44 against EKF 1.51 mean RMSE (raw ~7.8); the
+    # edge is a few percent and varies by seed, so the test averages seeds.
+    kw = dict(batch=128, obs_model="radar", process_sigma=0.5, bearing_sigma=1.5, range_sigma=0.2)
+    out = {"pf": [], "kf": []}
+    for seed in (1, 2, 3):
+        for kind in out:
+            env = make(kind, num_particles=2000, seed=seed, **kw)
+            env.set_seed(seed)
+            gen = torch.Generator().manual_seed(seed)
+            td = env.rollout(60, lambda td, g=gen: td.set("action", torch.randint(24, (128,), generator=g)),
+                             break_when_any_done=False)
+            out[kind].append(rmse(td))
+    pf, kf = sum(out["pf"]) / 3, sum(out["kf"]) / 3
+    assert pf < 0.98 * kf, out
 
 
 def test_no_model_found_raises():

@@ -11,8 +11,8 @@ One :meth:`ParticleFilter.step` per time step, for every row of any batch shape 
 Resampling is done lazily at the start of the next step so that the state a step returns (and
 its estimate, the weighted mean) comes from the weighted particles, before resampling noise.
 
-Collapse: where every likelihood of a row is zero (below the dtype's smallest normal number, see
-``collapse_log_likelihood``), NaN or inf (an outlier, a NaN reading), the row keeps its predicted
+Collapse: where every likelihood of a row is zero (below float64's smallest normal number, about
+``exp(-708)``, see ``collapse_log_likelihood``), NaN or inf (an outlier, a NaN reading), the row keeps its predicted
 particles and previous weights, adds nothing to its evidence and counts one collapse in
 ``state.collapses``; no NaN or inf ever reaches the outputs.
 
@@ -98,9 +98,11 @@ class ParticleFilter(nn.Module):
         compile: opt-in ``torch.compile`` of the weighting step (off by default; compiling costs
             tens of seconds per shape on a small CPU).
         collapse_log_likelihood: a row collapses when no particle's log-likelihood reaches this
-            value (or every one is NaN/inf). ``None`` (default): the log of the smallest normal number
-            of the particles' dtype (-87.3 in float32), i.e. every linear likelihood is zero or
-            denormal, which is what makes linear-weight filters divide 0 by 0. ``-inf``: only
+            value (or every one is NaN/inf). ``None`` (default): the log of float64's smallest normal
+            number (-708.4): every linear likelihood would be zero even in double precision (a reading
+            ~37 sigma from the best particle), which is what makes linear-weight filters divide 0 by 0.
+            (float32's -87.3, a 13-sigma miss, was measured to skip informative readings of the radar
+            model at large process noise and cost the PF its edge over the EKF.) ``-inf``: only
             impossible (``-inf``/NaN) likelihoods collapse; use it for filters that must be able to
             re-localise from far off (the step then always reweights in log space).
 
@@ -250,7 +252,7 @@ class ParticleFilter(nn.Module):
     def _collapse_floor(self, dtype: torch.dtype) -> float:
         if self.collapse_log_likelihood is not None:
             return float(self.collapse_log_likelihood)
-        return math.log(torch.finfo(dtype).tiny) if dtype.is_floating_point else -math.inf
+        return math.log(torch.finfo(torch.float64).tiny) if dtype.is_floating_point else -math.inf
 
     def _weights_ess(self, log_weights: Tensor, remember: bool = False) -> tuple[Tensor, Tensor, Tensor]:
         """``(w, sum w, ESS)`` with ``w = exp(max(lw, floor))`` (detached; ``[*B, N]``, ``[*B, 1]``,
