@@ -32,6 +32,15 @@ def make(kind, batch=4, obs_model="radar", num_particles=64, seed=0, **env_kw):
     return TransformedEnv(env, t)
 
 
+def random_policy(generator, batch):
+    """A uniformly random grid policy drawing from its own generator (reproducible rollouts)."""
+
+    def policy(td):
+        return td.set("action", torch.randint(24, (batch,), generator=generator))
+
+    return policy
+
+
 def rmse(td, key="observation"):
     return ((td["next", key] - td["next", "true_state"]) ** 2).sum(-1).mean().sqrt().item()
 
@@ -163,8 +172,7 @@ def test_radar_pf_beats_ekf_when_bearing_noise_is_large():
             env = make(kind, num_particles=2000, seed=seed, **kw)
             env.set_seed(seed)
             gen = torch.Generator().manual_seed(seed)
-            td = env.rollout(60, lambda td, g=gen: td.set("action", torch.randint(24, (128,), generator=g)),
-                             break_when_any_done=False)
+            td = env.rollout(60, random_policy(gen, 128), break_when_any_done=False)
             out[kind].append(rmse(td))
     pf, kf = sum(out["pf"]) / 3, sum(out["kf"]) / 3
     assert pf < 0.98 * kf, out
