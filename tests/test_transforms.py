@@ -142,22 +142,22 @@ def test_parallel_env():
 
 
 def test_filtering_lowers_error_cartesian_pf_matches_kalman():
-    # measured: raw 0.099, PF(500) 0.0781, KF 0.0776 at sigma 0.07; raw 0.705, PF 0.240, KF 0.240 at 0.5
+    # measured at sigma 0.5 on the same trajectories: raw 0.709, PF(500) 0.2423, KF 0.2416 (+0.3 %)
     res = {}
     for kind in ("pf", "kf"):
         env = make(kind, batch=64, obs_model="cartesian", num_particles=500, seed=1, obs_sigma=0.5)
-        env.set_seed(1)
-        td = env.rollout(150, break_when_any_done=False)
+        env.set_seed(1)  # same env seed and same policy draws: both filters see the same trajectories
+        td = env.rollout(150, random_policy(torch.Generator().manual_seed(1), 64), break_when_any_done=False)
         res[kind], res["raw"] = rmse(td), rmse(td, "measurement")
     assert res["pf"] < 0.5 * res["raw"]
     assert abs(res["pf"] - res["kf"]) / res["kf"] < 0.02
 
 
 def test_radar_pf_beats_raw_by_half():
-    # measured at the paper's radar noise: raw 0.352, PF(500) 0.147
+    # measured at the paper's radar noise: raw 0.330, PF(500) 0.144 (2.3x lower)
     env = make("pf", batch=64, obs_model="radar", num_particles=500, seed=1)
     env.set_seed(1)
-    td = env.rollout(150, break_when_any_done=False)
+    td = env.rollout(150, random_policy(torch.Generator().manual_seed(1), 64), break_when_any_done=False)
     assert rmse(td) < 0.5 * rmse(td, "measurement")
 
 
