@@ -71,11 +71,12 @@ from tensordict import TensorDict
 
 import configs
 from envs.grid import OBS_MODELS, GridNavEnv
-from trainers.cli import OneLineParser, non_negative_int, positive_int
+from trainers.cli import OneLineParser, non_negative_int, positive_float, positive_int, unit_float, writable_dir
 
 FILTERS = ("none", "pf", "kf")
 ENV_KEYS = ("obs_model", "obs_sigma", "range_sigma", "bearing_sigma", "process_sigma", "require_all_nodes")
 CHECKPOINT_VERSION = 1
+PROG = "python -m trainers.qtable"
 LOG_DTYPES = {"returns": torch.float64, "successes": torch.bool, "lengths": torch.int64}
 
 
@@ -89,26 +90,6 @@ def default_config() -> dict:
     cfg["env"] = {k: (task[k] if cfg["env"].get(k) is None else cfg["env"][k]) for k in ENV_KEYS}
     cfg["out"] = None
     return cfg
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
-
-
-def _unit_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
-    return value
 
 
 def _add_training_args(p: argparse.ArgumentParser, d: dict, with_filter: bool = True) -> None:
@@ -127,24 +108,24 @@ def _add_training_args(p: argparse.ArgumentParser, d: dict, with_filter: bool = 
     p.add_argument("--obs-model", choices=OBS_MODELS, default=e["obs_model"],
                    help=f"sensor: radar (range-bearing from the origin) or cartesian (z = s + noise) "
                         f"(default {e['obs_model']})")
-    p.add_argument("--obs-sigma", type=_positive_float, default=e["obs_sigma"],
+    p.add_argument("--obs-sigma", type=positive_float, default=e["obs_sigma"],
                    help=f"Cartesian observation noise std (default {e['obs_sigma']})")
-    p.add_argument("--range-sigma", type=_positive_float, default=e["range_sigma"],
+    p.add_argument("--range-sigma", type=positive_float, default=e["range_sigma"],
                    help=f"radar range noise std (default {e['range_sigma']})")
-    p.add_argument("--bearing-sigma", type=_positive_float, default=e["bearing_sigma"],
+    p.add_argument("--bearing-sigma", type=positive_float, default=e["bearing_sigma"],
                    help=f"radar bearing noise std in rad (default {e['bearing_sigma']})")
-    p.add_argument("--process-sigma", type=_positive_float, default=e["process_sigma"],
+    p.add_argument("--process-sigma", type=positive_float, default=e["process_sigma"],
                    help=f"motion noise std per step (default {e['process_sigma']})")
     p.add_argument("--require-all-nodes", action=argparse.BooleanOptionalAction, default=e["require_all_nodes"],
                    help="success needs every node hit in order first (use with --node-index)")
     p.add_argument("--node-index", action=argparse.BooleanOptionalAction, default=d["node_index"],
                    help="add the next-node index to the table's state: Q [51, 51, K, A]")
-    p.add_argument("--alpha", type=_positive_float, default=d["alpha"],
+    p.add_argument("--alpha", type=positive_float, default=d["alpha"],
                    help=f"learning rate (default {d['alpha']})")
-    p.add_argument("--gamma", type=_unit_float, default=d["gamma"], help=f"discount (default {d['gamma']})")
-    p.add_argument("--epsilon-start", type=_unit_float, default=d["epsilon_start"],
+    p.add_argument("--gamma", type=unit_float, default=d["gamma"], help=f"discount (default {d['gamma']})")
+    p.add_argument("--epsilon-start", type=unit_float, default=d["epsilon_start"],
                    help=f"exploration rate at the first episode (default {d['epsilon_start']})")
-    p.add_argument("--epsilon-end", type=_unit_float, default=d["epsilon_end"],
+    p.add_argument("--epsilon-end", type=unit_float, default=d["epsilon_end"],
                    help=f"exploration rate reached at the last episode, exponential decay (default "
                         f"{d['epsilon_end']})")
     p.add_argument("--eval-episodes", type=positive_int, default=d["eval_episodes"],
@@ -210,18 +191,6 @@ def check_config(cfg: dict) -> None:
         raise ValueError(f"device must be a torch device such as cpu or cuda, got {cfg['device']!r}") from None
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {cfg['device']!r} asked for but CUDA is not available")
-
-
-def _writable_dir(path: Path) -> Path:
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        raise SystemExit(f"python -m trainers.qtable: error: cannot write to --out {str(path)!r}: "
-                         f"{exc.strerror or exc}") from None
-    return path
 
 
 # ==============================================================================================
@@ -685,7 +654,7 @@ def _run_or_reuse(cfg: dict, out: Path, progress: bool) -> dict:
             if progress:
                 print(f"[reuse] {out}", flush=True)
             return m
-    _writable_dir(out)
+    writable_dir(out, PROG)
     with open(out / "config.json", "w") as f:
         json.dump(cfg, f, indent=1)
     return train(cfg, out, progress=progress)
@@ -755,7 +724,7 @@ def compare_main(argv) -> None:
                                  "shape, next to the paper's numbers) and the figures learning_curves.png, "
                                  "late_phase.png, paths.png.")
     args = p.parse_args(argv)
-    out = _writable_dir(Path(args.out))
+    out = writable_dir(Path(args.out), PROG)
     arms: dict[str, list[dict]] = {}
     for arm in args.filters:
         for k in range(args.seeds):
@@ -790,7 +759,7 @@ def sweep_main(argv) -> None:
                                "are reused); write sweep.md and sweep.png (greedy success rate against noise).")
     args = p.parse_args(argv)
     d = default_config()
-    out = _writable_dir(Path(args.out))
+    out = writable_dir(Path(args.out), PROG)
     levels = [("cartesian", s) for s in d["sweep"]["cartesian_sigmas"]] + ([("radar", None)] if d["sweep"]["radar"]
                                                                              else [])
     results: dict[tuple, dict[str, list[dict]]] = {}
@@ -862,12 +831,12 @@ def main(argv: list[str] | None = None) -> dict | None:
         with open(out / "config.json") as f:
             cfg = json.load(f)
         _check_or_exit(cfg)
-        return train(cfg, _writable_dir(out), resume=True, stop_after=args.stop_after, progress=not args.quiet)
+        return train(cfg, writable_dir(out, PROG), resume=True, stop_after=args.stop_after, progress=not args.quiet)
     cfg = config_from_args(args)
     out = Path(args.out or f"runs/qtable-{cfg['filter']}-{cfg['seed']}")
     cfg["out"] = str(out)
     _check_or_exit(cfg)
-    _writable_dir(out)
+    writable_dir(out, PROG)
     try:
         make_env(cfg, 1, 0)  # constructor checks of the env and the filter (bad values fail here, once)
     except ValueError as exc:

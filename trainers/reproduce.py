@@ -59,7 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trainers.cli import OneLineParser, positive_int
+from trainers.cli import OneLineParser, positive_int, writable_dir
 
 PROG = "python -m trainers.reproduce"
 STAGES = ("qtable", "sweep", "neat", "dqn")
@@ -128,17 +128,6 @@ def build_parser() -> argparse.ArgumentParser:
                         "localisation, beyond the paper) (default %(default)s)")
     p.add_argument("--quiet", action="store_true", help="no trainer progress lines (stage lines stay)")
     return p
-
-
-def _writable_dir(path: Path) -> Path:
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        raise SystemExit(f"{PROG}: error: cannot write to --out {str(path)!r}: {exc.strerror or exc}") from None
-    return path
 
 
 def _flags(d: dict) -> list[str]:
@@ -944,7 +933,7 @@ def main(argv: list[str] | None = None) -> Path:
         raise SystemExit(f"{PROG}: error: --quick conflicts with --scale {args.scale}")
     scale_name = "quick" if args.quick else (args.scale or "paper")
     scale = SCALES[scale_name]
-    out = _writable_dir(Path(args.out))
+    out = writable_dir(Path(args.out), PROG)
     command = " ".join([PROG] + argv)
     _log(f"scale {scale_name}, stages {' '.join(args.stages)}, out {out}")
     t0 = time.perf_counter()
