@@ -1,7 +1,8 @@
-# Tabular Q-learning on the grid task (paper Sec. Q-learning, Appendix A; ../shared/SPEC.md "trainers/qtable").
+# Tabular Q-learning on the grid task (paper Sec. "Q-learning" and Appendix A).
+# Every training key is a flag of `python -m trainers.qtable` or settable with --config FILE.
 task: grid                   # the task config (configs/grid.yaml) this trainer runs on
 env:                         # overrides of the task config for this experiment (null: keep the task's value)
-  obs_model: radar           # paper reproduction default: range 0.07, bearing 0.05 rad (SPEC "envs/grid")
+  obs_model: radar           # the paper reproduction: range noise 0.07, bearing noise 0.05 rad
   obs_sigma: null
   range_sigma: null
   bearing_sigma: null
@@ -10,7 +11,7 @@ env:                         # overrides of the task config for this experiment 
 filter: pf                   # none | pf | kf
 episodes: 30000
 num_particles: 500
-num_envs: 1024               # episodes run at once (SPEC pre-study: 8 to 2048 gave the same success rates)
+num_envs: 1024               # episodes run at once (8 to 2048 gave the same success rates)
 alpha: 0.001                 # learning rate
 gamma: 0.999                 # discount
 epsilon_start: 1.0           # epsilon = start * (end / start) ** (finished episodes / episodes)
@@ -19,26 +20,29 @@ grid_points: 51              # the estimate is snapped to the nearest of 51 x 51
 node_index: false            # add the next-node index to the table's state: Q [51, 51, K, A]
 seed: 0
 device: cpu
-threads: 0                   # torch CPU threads; 0: torch's default (one per core). Measured on an idle 2-core
-                             # machine, PF arm: 25.9 s with 2 threads, 41.3 s with 1; on a loaded machine 1 is steadier
+threads: 0                   # torch CPU threads; 0: torch's default (one per core); 1 is steadier on a shared machine
 eval_episodes: 2000          # fresh noisy greedy episodes for the final success rate (>= 1000)
-eval_seed_offset: 1000003    # evaluation seeds = training seeds + this (fresh noise, never the training draws)
+eval_seed_offset: 1000003    # evaluation seeds = training seed + this (fresh noise, never the training draws)
 checkpoint_every: 5000       # episodes between checkpoints
 log_every: 5000              # episodes between progress lines
 window: 50                   # sliding mean of the episode reward
-cv_zero_tol: 2.0             # CV is flagged meaningless when |mean| < cv_zero_tol standard errors of the mean
-ci_z: 1.959964               # Wilson interval, 95 %
-late_block: 250              # episodes per block of the late-phase band figure (min / max of the sliding mean)
-late_smooth: 1000            # window of the smoothed late-phase curve
+cv_zero_tol: 2.0             # a CV is flagged meaningless when |mean| < cv_zero_tol standard errors of the mean
+confidence: 0.95             # Wilson interval of the success rates
+figures: true                # draw the run's figures (learning curve, late phase, path) at the end
+
+# Not training keys: the figures' settings, the compare and sweep grids, the paper's numbers.
+plots:
+  late_block: 250            # episodes per block of the late-phase band figure (min / max of the sliding mean)
+  late_smooth: 1000          # window of the smoothed late-phase curve
 compare:
-  filters: [none, pf, kf]
+  filters: [none, kf, pf]
   seeds: 3
 sweep:
   cartesian_sigmas: [0.07, 0.25, 0.5, 1.0]
   radar: true                # also the radar model (range_sigma, bearing_sigma of the task config)
   filters: [none, kf, pf]
   seeds: 2
-paper:                       # the paper's Tables 1 and 2 (Q-learning), for the comparison table
+paper:                       # the paper's Tables 1 and 2 (Q-learning)
   filtered:
     early: {mean: 3.05e+8, variance: 4.49e+16, cv: 0.69}
     late: {mean: 6.25e+8, variance: 9.54e+13, cv: 0.016}

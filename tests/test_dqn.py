@@ -1,168 +1,303 @@
-"""trainers.dqn: a short run writes its outputs, no particle cloud reaches the replay buffer, the
-filtered agent sees the estimate, resume continues, bad flags fail in one line, CUDA and car paths."""
+"""trainers.dqn: a short run writes its files, no particle cloud reaches the replay buffer, the filtered agent
+sees the estimate, kill-and-resume equals an uninterrupted run, checkpoints are data, and every bad input
+(flag, config file, run directory) fails in one line with exit code 2 and writes nothing."""
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from trainers import dqn
+from trainers import dqn, experiments, plots
+from trainers.rundir import RunDir, RunError, load_tensors
 
-# tiny but complete runs: few envs, few particles, few gradient steps
+# tiny but complete runs: few envs, few particles, few gradient steps; checkpoints every 256 frames
 TINY = ["--num-envs", "8", "--frames-per-batch", "64", "--init-random-frames", "128", "--batch-size", "32",
         "--updates-per-batch", "2", "--eval-every", "256", "--eval-episodes", "8", "--eval-episodes-during", "4",
-        "--checkpoint-every", "256", "--log-every", "2", "--num-particles", "16", "--hidden", "16", "16"]
+        "--checkpoint-every", "256", "--log-every", "2", "--num-particles", "16", "--hidden", "16", "16",
+        "--quiet", "--no-figures"]
+TIMING = ("fps", "wall", "train_fps", "wall_s")
 
 
-def _run(tmp_path, name, *extra):
-    out = tmp_path / name
-    result = dqn.main([*TINY, "--out", str(out), *extra])
-    return out, result
+def _untimed(rows):
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
 
 
-def _cfg(**overrides):
-    return dqn.resolve({**dqn.load_config(), "resume": False, "num_particles": 16, **overrides})
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """A finished 512-frame PF run (checkpoints at 256 and 512 frames) and its metrics; copy it before changing it."""
+    out = tmp_path_factory.mktemp("dqn") / "run"
+    return out, dqn.main([*TINY, "--filter", "pf", "--total-frames", "512", "--out", str(out)])
 
 
-def test_short_pf_run_writes_outputs_and_buffer_holds_no_cloud(tmp_path):
-    out, result = _run(tmp_path, "pf", "--filter", "pf", "--total-frames", "512")
-    for name in ("config.json", "metrics.json", "metrics.csv", "policy.pt", "checkpoint.pt", "eval.json",
-                 "returns.png", "success.png"):
+@pytest.fixture
+def run_copy(finished, tmp_path):
+    return Path(shutil.copytree(finished[0], tmp_path / "run"))
+
+
+def _fails(argv, capsys, *words):
+    """``dqn.main(argv)`` exits with code 2 and one stderr line holding every word; returns the line."""
+    with pytest.raises(SystemExit) as info:
+        dqn.main(argv)
+    err = capsys.readouterr().err.strip()
+    assert info.value.code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert all(w in err for w in words), err
+    return err
+
+
+def test_run_writes_its_files_and_the_buffer_holds_no_cloud(finished):
+    out, metrics = finished
+    for name in ("config.json", "checkpoint.pt", "checkpoint.prev.pt", "history.json", "policy.pt", "metrics.json"):
         assert (out / name).is_file(), name
-    rows = json.loads((out / "metrics.json").read_text())
+    rows = json.loads((out / "history.json").read_text())
     assert [r["frames"] for r in rows] == list(range(64, 513, 64))
-    assert any(r.get("eval_success") is not None for r in rows)
-    assert result["episodes"] == 8 and 0.0 <= result["success_rate"] <= 1.0 and result["frames"] == 512
-    assert json.loads((out / "config.json").read_text())["filter"] == "pf"
+    assert [r["eval_success"] is not None for r in rows if "eval_success" in r] == [True, True]
+    assert metrics == json.loads((out / "metrics.json").read_text())
+    assert metrics["episodes"] == 8 and 0 <= metrics["successes"] <= 8 and metrics["frames"] == 512
+    assert metrics["filter"] == "pf" and metrics["obs_rmse"] > 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["env"]["filter"] == "pf" and config["collector"]["total_frames"] == 512
+    assert config["env"]["reward_scale"] == 0.001  # the task's value, resolved
 
-    # the replay buffer's contents, as checkpointed: the diagnostics are there, the cloud is not
-    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(ckpt["config"]["buffer_size"]), batch_size=64)
+    # the checkpoint is data (weights_only) and its replay buffer has the diagnostics but not the cloud
+    ckpt = load_tensors(out / "checkpoint.pt")
+    assert ckpt["frames"] == 512 and ckpt["iteration"] == 8 and ckpt["config"] == config
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config["buffer"]["buffer_size"]), batch_size=64)
     buffer.load_state_dict(ckpt["replay"])
     assert len(buffer) == 512
-    sample = buffer.sample()
-    keys = set(sample.keys(True, True))
+    keys = set(buffer.sample().keys(True, True))
     assert ("pf", "ess") in keys and ("next", "pf", "ess") in keys and "agent_input" in keys
-    assert not any(isinstance(k, tuple) and any(str(p).startswith("_") for p in k) for k in keys), keys
-    for key in (("pf", "_particles"), ("pf", "_log_weights"), ("next", "pf", "_particles")):
-        assert key not in keys
+    assert not any(isinstance(k, tuple) and any(p.startswith("_") for p in k) for k in keys), keys
 
-    # the saved weights rebuild the greedy actor
-    actor, cfg = dqn.load_policy(out)
+    actor, args = dqn.load_policy(out)
     td = TensorDict({"agent_input": torch.zeros(3, 3)}, [3])
-    assert actor(td)["action"].shape == (3, 24) and cfg["filter"] == "pf"
+    assert actor(td)["action"].shape == (3, 24) and args.filter == "pf"
+
+
+def test_figures_are_drawn_from_the_saved_files(run_copy):
+    plots.dqn_run_figures(run_copy)
+    assert (run_copy / "returns.png").stat().st_size > 0 and (run_copy / "success.png").stat().st_size > 0
+    plots.dqn_compare_figure({"pf": [run_copy]}, run_copy / "compare.png")
+    assert (run_copy / "compare.png").is_file()
+    (run_copy / "history.json").write_text('[{"frames": 64,')
+    with pytest.raises(RunError, match="history.json"):
+        plots.dqn_run_figures(run_copy)
 
 
 @pytest.mark.parametrize("filt", ["pf", "kf"])
 def test_filtered_agent_sees_the_estimate_not_the_measurement(filt):
-    cfg = _cfg(filter=filt)
-    env = dqn.make_env(cfg, 6, seed=3)
-    actor = dqn.make_actor(cfg, env)
-    assert list(actor.in_keys) == [dqn.AGENT_INPUT]
+    args = dqn.parse([*TINY, "--filter", filt])[0]
+    env = dqn.make_env(args, 6, seed=3)
+    assert list(dqn.make_actor(args, env).in_keys) == [dqn.AGENT_INPUT]
     with torch.no_grad():
-        td = env.rollout(5, actor, break_when_any_done=False)
-    nxt = td["next"]
+        nxt = env.rollout(5, dqn.make_actor(args, env), break_when_any_done=False)["next"]
     if filt == "pf":
         w = torch.softmax(nxt["pf", "_log_weights"], -1)
         estimate = (w.unsqueeze(-1) * nxt["pf", "_particles"]).sum(-2)
     else:
         estimate = nxt["kf", "_mean"]
     torch.testing.assert_close(nxt["observation"], estimate, atol=1e-4, rtol=1e-4)
-    lo, hi = env.base_env.config["domain"]
+    lo, hi = env.base_env.lo, env.base_env.hi
     scaled = lambda x: (x - (lo + hi) / 2) / ((hi - lo) / 2)  # noqa: E731
     torch.testing.assert_close(nxt["agent_input"][..., :2], scaled(nxt["observation"]))
     assert not torch.allclose(nxt["agent_input"][..., :2], scaled(nxt["measurement"]))
     torch.testing.assert_close(nxt["agent_input"][..., 2], nxt["target_index"].float() / env.base_env.num_nodes)
-    # the unfiltered agent sees the raw measurement
-    raw_cfg = _cfg(filter="none")
-    raw_env = dqn.make_env(raw_cfg, 6, seed=3)
+    raw_args = dqn.parse([*TINY, "--filter", "none"])[0]
+    raw_env = dqn.make_env(raw_args, 6, seed=3)
     with torch.no_grad():
-        raw = raw_env.rollout(3, dqn.make_actor(raw_cfg, raw_env), break_when_any_done=False)
-    assert "measurement" not in raw["next"].keys()
-    torch.testing.assert_close(raw["next", "agent_input"][..., :2], scaled(raw["next", "observation"]))
+        raw = raw_env.rollout(3, dqn.make_actor(raw_args, raw_env), break_when_any_done=False)["next"]
+    assert "measurement" not in raw.keys()
+    torch.testing.assert_close(raw["agent_input"][..., :2], scaled(raw["observation"]))
 
 
-def test_resume_continues_frames_and_loads_weights(tmp_path):
-    out, _ = _run(tmp_path, "run", "--filter", "none", "--total-frames", "256")
-    policy = torch.load(out / "policy.pt", weights_only=True)
-    # a resume with nothing left to collect keeps the weights as they were
-    dqn.main(["--resume", str(out), "--total-frames", "256"])
-    again = torch.load(out / "policy.pt", weights_only=True)
-    assert all(torch.equal(policy[k], again[k]) for k in policy)
-    # a resume with more frames continues the count from the checkpoint
-    result = dqn.main(["--resume", str(out), "--total-frames", "512"])
-    rows = json.loads((out / "metrics.json").read_text())
-    assert [r["frames"] for r in rows] == list(range(64, 513, 64))
-    assert [r["iteration"] for r in rows] == list(range(1, 9))
-    assert result["frames"] == 512
-    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
-    assert ckpt["frames"] == 512 and ckpt["config"]["total_frames"] == 512
-    moved = torch.load(out / "policy.pt", weights_only=True)
-    assert any(not torch.equal(policy[k], moved[k]) for k in policy)  # it trained on
+def test_killed_run_resumes_from_its_checkpoint_and_ends_as_the_uninterrupted_one(tmp_path, monkeypatch):
+    argv = [*TINY, "--filter", "pf", "--total-frames", "512"]
+    whole = dqn.main([*argv, "--out", str(tmp_path / "whole")])
+
+    saves = []
+    save = RunDir.save_checkpoint
+
+    def killed_after_the_first(self, state):
+        save(self, state)
+        saves.append(state["frames"])
+        raise KeyboardInterrupt  # as if killed before the next checkpoint
+
+    monkeypatch.setattr(RunDir, "save_checkpoint", killed_after_the_first)
+    with pytest.raises(KeyboardInterrupt):
+        dqn.main([*argv, "--out", str(tmp_path / "killed")])
+    assert saves == [256] and not (tmp_path / "killed" / "metrics.json").exists()
+    monkeypatch.setattr(RunDir, "save_checkpoint", save)
+
+    collected = []
+
+    class Counting(dqn.Collector):
+        def iterator(self):
+            for data in super().iterator():
+                collected.append(data.numel())
+                yield data
+
+    monkeypatch.setattr(dqn, "Collector", Counting)
+    resumed = dqn.main(["--resume", str(tmp_path / "killed"), "--quiet"])
+    assert sum(collected) == 512 - 256  # the frames before the checkpoint are not collected again
+    assert _untimed([resumed]) == _untimed([whole])
+    a, b = (load_tensors(tmp_path / d / "policy.pt") for d in ("whole", "killed"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    history = [json.loads((tmp_path / d / "history.json").read_text()) for d in ("whole", "killed")]
+    assert _untimed(history[0]) == _untimed(history[1])
+
+
+def test_resume_extends_a_finished_run_and_refuses_other_changes(run_copy, capsys):
+    before = load_tensors(run_copy / "policy.pt")
+    again = dqn.main(["--resume", str(run_copy), "--quiet"])  # nothing left to collect: the same weights
+    assert again["frames"] == 512
+    assert all(torch.equal(before[k], v) for k, v in load_tensors(run_copy / "policy.pt").items())
+    _fails(["--resume", str(run_copy), "--lr", "0.5"], capsys, "--lr 0.5", "--total-frames")
+    longer = dqn.main(["--resume", str(run_copy), "--total-frames", "768", "--quiet"])
+    rows = json.loads((run_copy / "history.json").read_text())
+    assert longer["frames"] == 768 and [r["iteration"] for r in rows] == list(range(1, 13))
+    assert json.loads((run_copy / "config.json").read_text())["collector"]["total_frames"] == 768
+    assert any(not torch.equal(before[k], v) for k, v in load_tensors(run_copy / "policy.pt").items())
+
+
+def test_crafted_pickle_checkpoint_is_refused(run_copy, tmp_path, capsys):
+    marker = tmp_path / "pwned"
+
+    class Crafted:
+        def __reduce__(self):
+            return open, (str(marker), "w")  # unpickling this would create the marker file
+
+    torch.save({"config": json.loads((run_copy / "config.json").read_text()), "x": Crafted()},
+               run_copy / "checkpoint.pt")
+    (run_copy / "checkpoint.prev.pt").unlink()
+    _fails(["--resume", str(run_copy)], capsys, "checkpoint.pt", "refused")
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("damage", ["empty", "truncated", "garbage"])
+def test_broken_checkpoint_names_the_file_or_falls_back_to_the_previous(run_copy, damage, capsys):
+    path = run_copy / "checkpoint.pt"
+    data = path.read_bytes()
+    path.write_bytes({"empty": b"", "truncated": data[: len(data) // 2], "garbage": b"not a checkpoint"}[damage])
+    metrics = dqn.main(["--resume", str(run_copy), "--quiet"])  # checkpoint.prev.pt (256 frames) is intact
+    err = capsys.readouterr().err
+    assert "checkpoint.pt" in err and "previous checkpoint" in err and metrics["frames"] == 512
+    assert [r["frames"] for r in json.loads((run_copy / "history.json").read_text())] == list(range(64, 513, 64))
+    path.write_bytes(b"")
+    (run_copy / "checkpoint.prev.pt").write_bytes(data[:100])
+    _fails(["--resume", str(run_copy)], capsys, "checkpoint")
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda text: "", ["config.json", "empty"]),
+    (lambda text: text[: len(text) // 2], ["config.json", "not valid JSON"]),
+    (lambda text: text.replace('"filter": "pf"', '"filter": "none"'), ["config.json", "env.filter"]),
+    (lambda text: text.replace('"num_envs": 8', '"num_envs": "eight"'), ["config.json", "num_envs"]),
+])
+def test_damaged_or_edited_config_json_is_refused(run_copy, edit, words, capsys):
+    path = run_copy / "config.json"
+    path.write_text(edit(path.read_text()))
+    _fails(["--resume", str(run_copy)], capsys, *words)
+
+
+def test_new_run_into_another_runs_directory_needs_overwrite(run_copy, capsys):
+    _fails([*TINY, "--total-frames", "128", "--out", str(run_copy)], capsys, "--overwrite")
+    assert load_tensors(run_copy / "checkpoint.pt")["frames"] == 512  # untouched
+    assert dqn.main([*TINY, "--total-frames", "128", "--out", str(run_copy), "--overwrite"])["frames"] == 128
+
+
+def _bad_config(tmp_path, text):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    return str(path)
 
 
 @pytest.mark.parametrize("argv, words", [
-    (["--num-envs", "0"], "num_envs"),
-    (["--filter", "bogus"], "bogus"),
-    (["--env", "car", "--filter", "kf"], "kf"),
-    (["--frames-per-batch", "100", "--num-envs", "32"], "multiple"),
-    (["--lr", "fast"], "--lr"),
-    (["--obs-sigma", "-1"], "obs_sigma"),
-    (["--device", "tpu"], "device"),
-    (["--resume", "/nonexistent/run"], "config.json"),
+    (["--threads", "-1"], ["--threads", "-1"]),
+    (["--seed", "-1"], ["--seed", "-1"]),
+    (["--seed", str(2**31)], ["--seed", str(2**31)]),
+    (["--device", "cuda:7"], ["--device", "cuda:7"]),
+    (["--device", "tpu"], ["--device", "tpu"]),
+    (["--num-envs", "0"], ["--num-envs", "'0'"]),
+    (["--filter", "bogus"], ["--filter", "bogus"]),
+    (["--lr", "fast"], ["--lr", "fast"]),
+    (["--frames-per-batch", "100"], ["--frames-per-batch 100", "--num-envs"]),
+    (["--task", "car", "--filter", "kf"], ["--filter kf"]),
+    (["--obs-sigma", "-1"], ["--obs-sigma", "-1"]),
+    (["--task", "car", "--track", "/nonexistent/map.png"], ["map.png"]),
+    (["--resume", "/nonexistent/run"], ["/nonexistent/run"]),
+    (["CONFIG", "collector: {total_frames: [1"], ["bad.yaml", "YAML"]),
+    (["CONFIG", "total_frames: 100"], ["total_frames", "collector"]),
+    (["CONFIG", "env: {num_envs: 0}"], ["bad.yaml", "--num-envs", "'0'"]),
+    (["CONFIG", "buffer: 5"], ["bad.yaml", "buffer"]),
 ])
-def test_bad_values_fail_in_one_line(argv, words, capsys):
-    with pytest.raises(SystemExit) as info:
-        dqn.main(argv)
-    assert info.value.code == 2
-    err = capsys.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err and words in err, err
+def test_bad_values_fail_in_one_line_and_write_nothing(argv, words, tmp_path, capsys):
+    if argv[0] == "CONFIG":
+        argv = ["--config", _bad_config(tmp_path, argv[1])]
+    _fails([*argv, "--out", str(tmp_path / "out")], capsys, *words)
+    assert not (tmp_path / "out").exists()
 
 
-def test_every_config_key_is_a_flag(capsys):
-    cfg = dqn.load_config()
-    assert set(cfg) - {"tasks"} == set(dqn.FLAGS)
+def test_out_that_is_a_file_or_unwritable_fails_in_one_line(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    _fails([*TINY, "--out", str(tmp_path / "file")], capsys, "--out", "file")
+    if os.geteuid() != 0:  # root writes anywhere
+        (tmp_path / "locked").mkdir(mode=0o500)
+        _fails([*TINY, "--out", str(tmp_path / "locked" / "run")], capsys, "--out", "locked")
+
+
+def test_command_line_exit_code_is_2_without_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "trainers.dqn", "--threads", "-1", "--out", str(tmp_path / "out")],
+                          capture_output=True, text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "--threads" in proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "out").exists()
+
+
+def test_every_config_key_is_a_flag_with_its_default_shown(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
         dqn.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
     assert info.value.code == 0
-    text = capsys.readouterr().out
-    assert all(f"--{k.replace('_', '-')}" in text for k in dqn.FLAGS) and "compare" in text
+    for key, value in dqn.DEFAULTS_FLAT.items():
+        assert f"--{key.replace('_', '-')}" in text, key
+        shown = value if not isinstance(value, bool) else value
+        assert f"(default: {shown})" in text or isinstance(value, list), key
+    assert set(dqn.DEFAULTS) == {*dqn.GROUPS, *dqn.SECTIONS, "seed", "device", "threads"}
+    # a grouped config file overrides the same keys
+    config = _bad_config(tmp_path, "collector: {total_frames: 128}\nnetwork: {hidden: [8]}\n")
+    args, saved, _ = dqn.parse(["--config", config, "--lr", "0.01"])
+    assert args.total_frames == 128 and args.hidden == [8] and args.lr == 0.01
+    assert saved["collector"]["total_frames"] == 128 and saved["optim"]["lr"] == 0.01
 
 
-def test_compare_writes_table_and_figure(tmp_path):
-    out = tmp_path / "cmp"
-    results = dqn.main(["compare", *TINY, "--filter", "none", "kf", "--seeds", "1", "--total-frames", "128",
-                        "--out", str(out)])
-    assert [r["filter"] for r in results] == ["none", "kf"]
-    table = (out / "compare.md").read_text()
-    assert "| none | 1 |" in table and "| kf | 1 |" in table
-    assert (out / "compare.png").is_file() and (out / "kf-seed0" / "eval.json").is_file()
+def test_compare_runs_every_filter_and_writes_its_table(tmp_path):
+    summary = experiments.dqn_compare(tmp_path / "cmp", seeds=[0], filters=["none", "kf"],
+                                      flags=[*TINY, "--total-frames", "128"], progress=False)
+    assert [row["filter"] for row in summary["table"]] == ["none", "kf"]
+    assert all(row["runs"] == 1 and row["episodes"] == 8 for row in summary["table"])
+    assert (tmp_path / "cmp" / "compare.png").is_file() and (tmp_path / "cmp" / "compare.json").is_file()
+    assert (tmp_path / "cmp" / "kf-s0" / "metrics.json").is_file()
+
+
+@pytest.mark.parametrize("filt, extra", [("none", ["--track", "oval"]), ("pf", ["--car-filter", "pose"])])
+def test_car_runs(tmp_path, filt, extra):
+    metrics = dqn.main([*TINY, "--task", "car", "--filter", filt, *extra, "--total-frames", "128",
+                        "--num-particles", "8", "--out", str(tmp_path / "car")])
+    assert metrics["frames"] == 128 and metrics["task"] == "car" and metrics["obs_rmse"] > 0
+    config = json.loads((tmp_path / "car" / "config.json").read_text())
+    assert config["env"]["track"] == extra[1] if extra[0] == "--track" else config["env"]["car_filter"] == "pose"
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
-def test_cuda_run(tmp_path):
-    out, result = _run(tmp_path, "cuda", "--filter", "pf", "--total-frames", "256", "--device", "cuda")
-    assert result["frames"] == 256
-    ckpt = torch.load(out / "checkpoint.pt", weights_only=False, map_location="cpu")
-    assert ckpt["config"]["device"] == "cuda"
-
-
-def _car_importable() -> bool:
-    try:
-        import envs.car  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-@pytest.mark.skipif(not _car_importable(), reason="envs/car.py (CarEnv) does not import yet")
-@pytest.mark.parametrize("filt", ["none", "pf"])
-def test_car_env_runs(tmp_path, filt):
-    out, result = _run(tmp_path, f"car-{filt}", "--env", "car", "--filter", filt, "--total-frames", "128",
-                       "--num-particles", "8")
-    assert result["frames"] == 128 and result["task"] == "car"
-    assert (out / "policy.pt").is_file()
+def test_cuda_run_resumes(tmp_path):
+    out = tmp_path / "cuda"
+    dqn.main([*TINY, "--filter", "pf", "--total-frames", "256", "--device", "cuda", "--out", str(out)])
+    metrics = dqn.main(["--resume", str(out), "--total-frames", "512", "--quiet"])
+    assert metrics["frames"] == 512 and load_tensors(out / "checkpoint.pt")["config"]["device"] == "cuda"

@@ -1,21 +1,30 @@
-"""Tests of trainers.qtable: the batched update rule, a small run that learns, exact resume, the
-run directory (metrics, figures, checkpoints), compare/sweep outputs, and clean CLI errors."""
+"""Tests of trainers.qtable: the batched update rule and that the flags reach it, a small run that learns, the
+run directory, exact resume (and that a resume really starts from the checkpoint), checkpoints that are data,
+edited or broken run files, and one-line CLI errors with exit code 2."""
 
 from __future__ import annotations
 
 import json
+import os
+import pickle
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
+from envs.grid import GridNavEnv
 from trainers import qtable
+from trainers.rundir import load_tensors
 
+ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--episodes", "800", "--num-envs", "64", "--num-particles", "20", "--eval-episodes", "1000",
          "--obs-model", "cartesian", "--checkpoint-every", "400", "--quiet"]
+TINY = ["--filter", "pf", "--episodes", "300", "--num-envs", "32", "--num-particles", "10", "--eval-episodes", "100",
+        "--checkpoint-every", "100", "--quiet", "--no-figures", "--seed", "3"]
+TIMING = {"train_time_s", "train_cpu_time_s", "eval_time_s", "episodes_per_s", "env_steps_per_s"}
 
 
 def reference_update(q, s, a, r, s_next, terminated, alpha, gamma):
@@ -32,6 +41,17 @@ def reference_update(q, s, a, r, s_next, terminated, alpha, gamma):
     return q
 
 
+def one_line_exit(capsys, argv) -> str:
+    """Run main(argv), expect exit code 2 and exactly one stderr line; return it."""
+    with pytest.raises(SystemExit) as info:
+        qtable.main(argv)
+    assert info.value.code == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("python -m trainers.qtable: error: "), lines
+    return lines[0]
+
+
+# ---- the update ------------------------------------------------------------------------------
 def test_update_equals_python_loop_with_collisions():
     gen = torch.Generator().manual_seed(0)
     q = torch.randn(4, 3, generator=gen, dtype=torch.float64)
@@ -49,34 +69,56 @@ def test_update_equals_python_loop_with_collisions():
 def test_update_collision_rule_is_the_mean():
     q = torch.zeros(2, 2, dtype=torch.float64)
     s, a = torch.tensor([0, 0]), torch.tensor([1, 1])
-    term = torch.tensor([True, True])
-    qtable.q_update(q, s, a, torch.tensor([1.0, 3.0]), s, term, 0.5, 0.9)
+    qtable.q_update(q, s, a, torch.tensor([1.0, 3.0]), s, torch.tensor([True, True]), 0.5, 0.9)
     assert q[0, 1].item() == pytest.approx(0.5 * 2.0)  # alpha x mean(1, 3), not x their sum
     assert q.sum().item() == pytest.approx(1.0)
 
 
-def test_truncation_bootstraps_termination_does_not():
-    q = torch.tensor([[0.0, 0.0], [10.0, 4.0]], dtype=torch.float64)
-    for terminated, expected in ((False, 0.5 * (1.0 + 0.9 * 10.0)), (True, 0.5)):
+def test_update_by_hand_truncation_bootstraps_termination_does_not():
+    q = torch.tensor([[2.0, 0.0], [10.0, 4.0]], dtype=torch.float64)
+    # Q(0,0) = 2 -> 2 + 0.3 * (1 + 0.5 * max(10, 4) - 2) = 3.2 when not terminated; 2 + 0.3 * (1 - 2) = 1.7 if it is
+    for terminated, expected in ((False, 3.2), (True, 1.7)):
         qq = q.clone()
         qtable.q_update(qq, torch.tensor([0]), torch.tensor([0]), torch.tensor([1.0]), torch.tensor([1]),
-                        torch.tensor([terminated]), 0.5, 0.9)
+                        torch.tensor([terminated]), 0.3, 0.5)
         assert qq[0, 0].item() == pytest.approx(expected)
 
 
+def test_hyperparameters_reach_the_update(tmp_path, monkeypatch):
+    """--alpha and --gamma (not the config defaults) are what the loop's updates use."""
+    real, seen = qtable.q_update, {"steps": 0, "bootstrapped": 0}
+
+    def spy(q, s, a, r, s_next, terminated, alpha, gamma):
+        before = q.clone()
+        delta = real(q, s, a, r, s_next, terminated, alpha, gamma)
+        torch.testing.assert_close(q, reference_update(before, s, a, r, s_next, terminated, 0.3, 0.5), rtol=0,
+                                   atol=1e-9)
+        seen["steps"] += 1
+        seen["bootstrapped"] += int(((before[s_next].amax(-1) != 0) & ~terminated).sum())
+        return delta
+
+    monkeypatch.setattr(qtable, "q_update", spy)
+    qtable.main(["--filter", "none", "--episodes", "20", "--num-envs", "8", "--eval-episodes", "10", "--alpha", "0.3",
+                 "--gamma", "0.5", "--quiet", "--no-figures", "--out", str(tmp_path / "run")])
+    assert seen["steps"] > 10 and seen["bootstrapped"] > 0  # gamma entered the TD errors
+
+
 def test_epsilon_decays_exponentially_from_start_to_end():
-    cfg = {**qtable.default_config(), "episodes": 100}
+    cfg = {**qtable.training_defaults(), "episodes": 100}
     assert qtable.epsilon_at(cfg, 0) == pytest.approx(1.0)
     assert qtable.epsilon_at(cfg, 50) == pytest.approx(10 ** -2.5)
     assert qtable.epsilon_at(cfg, 100) == pytest.approx(1e-5)
 
 
-def test_wilson_interval_contains_the_rate():
-    lo, hi = qtable.wilson_interval(30, 100, 1.959964)
-    assert lo < 0.3 < hi and hi - lo < 0.2
-    assert qtable.wilson_interval(0, 50, 1.959964)[0] == 0.0
+def test_node_index_adds_the_next_node_to_the_state():
+    cfg = {**qtable.training_defaults(), "node_index": True}
+    env = GridNavEnv(batch_size=[2])
+    obs = torch.tensor([[3.0, 3.0], [3.0, 3.0]])
+    idx = qtable.state_index(obs, torch.tensor([0, 5]), env, cfg)
+    assert idx[0] != idx[1] and int(idx.max()) < 51 * 51 * env.num_nodes
 
 
+# ---- a small run -----------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def small_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("qtable") / "run"
@@ -93,93 +135,214 @@ def test_small_run_learns(small_run):
 
 
 def test_run_directory_and_metrics_fields(small_run):
-    out, _ = small_run
-    with open(out / "metrics.json") as f:
-        m = json.load(f)
+    out, returned = small_run
+    m = json.loads((out / "metrics.json").read_text())
+    assert m == returned
     for phase in ("early", "late"):
         for series in ("raw", "sliding_mean"):
-            stats = m["phases"][phase][series]
-            assert {"mean", "variance", "cv", "cv_meaningful", "n"} <= set(stats)
-    assert len(m["sliding_mean"]) == m["episodes"] - m["window"] + 1
-    assert {"success_rate", "ci95", "episodes"} <= set(m["eval"])
+            assert {"mean", "variance", "cv", "cv_meaningful", "n"} <= set(m["phases"][phase][series])
+    assert m["phases"]["late"]["episodes"] == [800 - 266, 800]
     assert m["eval"]["ci95"][0] <= m["eval"]["success_rate"] <= m["eval"]["ci95"][1]
     assert m["train_time_s"] > 0 and m["episodes_per_s"] > 0
-    assert np.load(out / "returns.npy").shape == (800,)
-    assert np.load(out / "successes.npy").dtype == bool
+    episodes = load_tensors(out / "episodes.pt")
+    assert episodes["returns"].shape == (800,) and episodes["successes"].dtype == torch.bool
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["filter"] == "pf" and cfg["env"]["obs_model"] == "cartesian" and cfg["alpha"] == 0.001
-    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
-    torch.testing.assert_close(ckpt["q"], torch.load(out / "q_table.pt", weights_only=True))
-    assert ckpt["q"].shape == (51, 51, 24)
+    torch.testing.assert_close(load_tensors(out / "checkpoint.pt")["q"], load_tensors(out / "q_table.pt"))
+    assert load_tensors(out / "q_table.pt").shape == (51, 51, 24)
+    assert len(json.loads((out / "eval.json").read_text())["greedy"]["path"]["true"]) >= 2
     for name in ("learning_curve.png", "late_phase.png", "path.png"):
         assert (out / name).stat().st_size > 1000
 
 
-def test_resume_equals_uninterrupted(tmp_path):
-    args = ["--filter", "pf", "--episodes", "300", "--num-envs", "32", "--num-particles", "10",
-            "--eval-episodes", "100", "--checkpoint-every", "100", "--quiet", "--seed", "3"]
-    full = qtable.main([*args, "--out", str(tmp_path / "full")])
-    assert qtable.main([*args, "--out", str(tmp_path / "cut"), "--stop-after", "100"]) is None
-    assert not (tmp_path / "cut" / "metrics.json").exists()
-    resumed = qtable.main(["--resume", str(tmp_path / "cut"), "--quiet"])
-    q_full = torch.load(tmp_path / "full" / "q_table.pt", weights_only=True)
-    q_cut = torch.load(tmp_path / "cut" / "q_table.pt", weights_only=True)
-    assert torch.equal(q_full, q_cut) and q_full.abs().sum() > 0
-    np.testing.assert_array_equal(np.load(tmp_path / "full" / "returns.npy"), np.load(tmp_path / "cut" / "returns.npy"))
-    timing = {"train_time_s", "train_cpu_time_s", "eval_time_s", "episodes_per_s", "env_steps_per_s", "config"}
-    assert {k: v for k, v in full.items() if k not in timing} == {k: v for k, v in resumed.items() if k not in timing}
+# ---- resume ----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """An uninterrupted run and one stopped at episode 200 (checkpoints at 100 and 200), with the number of
+    env steps each executed."""
+    root = tmp_path_factory.mktemp("resume")
+    calls = count_steps()
+    with calls:
+        full = qtable.main([*TINY, "--out", str(root / "full")])
+        full_steps = calls.n
+        assert qtable.main([*TINY, "--out", str(root / "cut"), "--stop-after", "200"]) is None
+        cut_steps = calls.n - full_steps
+    return {"root": root, "full": full, "full_steps": full_steps, "cut_steps": cut_steps}
 
 
-@pytest.mark.parametrize("argv", [
-    ["--filter", "foo"],
-    ["--episodes", "0"],
-    ["--obs-sigma", "-0.1"],
-    ["--range-sigma", "nan"],
-    ["--num-envs", "two"],
-    ["--gamma", "1.5"],
-    ["--resume", "/nonexistent/run"],
-    ["compare", "--filters", "pf", "bogus"],
+class count_steps:
+    """Counts GridNavEnv._step calls while active (training and evaluation alike)."""
+
+    def __enter__(self):
+        self.n, self.real = 0, GridNavEnv._step
+
+        def counted(env, td):
+            self.n += 1
+            return self.real(env, td)
+
+        GridNavEnv._step = counted
+        return self
+
+    def __exit__(self, *exc):
+        GridNavEnv._step = self.real
+
+
+def cut_copy(runs, tmp_path) -> Path:
+    dest = tmp_path / "cut"
+    shutil.copytree(runs["root"] / "cut", dest)
+    return dest
+
+
+def same_result(full: dict, resumed: dict, full_dir: Path, resumed_dir: Path) -> None:
+    assert {k: v for k, v in full.items() if k not in TIMING} == {k: v for k, v in resumed.items() if k not in TIMING}
+    assert torch.equal(load_tensors(full_dir / "q_table.pt"), load_tensors(resumed_dir / "q_table.pt"))
+    for key, value in load_tensors(full_dir / "episodes.pt").items():
+        assert torch.equal(value, load_tensors(resumed_dir / "episodes.pt")[key])
+
+
+def test_resume_equals_uninterrupted_and_starts_from_the_checkpoint(runs, tmp_path):
+    cut = cut_copy(runs, tmp_path)
+    assert not (cut / "metrics.json").exists()
+    assert load_tensors(cut / "checkpoint.pt")["counters"]["finished"] == 200
+    with count_steps() as calls:
+        resumed = qtable.main(["--resume", str(cut), "--quiet"])
+    same_result(runs["full"], resumed, runs["root"] / "full", cut)
+    # a restart from scratch would redo the cut run's steps: the two parts add up to the whole
+    assert runs["cut_steps"] > 0 and runs["cut_steps"] + calls.n == runs["full_steps"]
+
+
+def test_resume_falls_back_to_the_previous_checkpoint(runs, tmp_path, capsys):
+    cut = cut_copy(runs, tmp_path)
+    (cut / "checkpoint.pt").write_bytes((cut / "checkpoint.pt").read_bytes()[:1000])  # truncated
+    resumed = qtable.main(["--resume", str(cut), "--quiet"])
+    err = capsys.readouterr().err
+    assert "checkpoint.prev.pt" in err and "checkpoint.pt" in err and len(err.strip().splitlines()) == 1
+    same_result(runs["full"], resumed, runs["root"] / "full", cut)
+
+
+@pytest.mark.parametrize("content", [b"", b"garbage, not a checkpoint", "truncated"])
+def test_broken_checkpoint_without_fallback_is_one_line(runs, tmp_path, capsys, content):
+    cut = cut_copy(runs, tmp_path)
+    (cut / "checkpoint.prev.pt").unlink()
+    data = (cut / "checkpoint.pt").read_bytes()
+    (cut / "checkpoint.pt").write_bytes(data[: len(data) // 2] if content == "truncated" else content)
+    assert "checkpoint.pt" in one_line_exit(capsys, ["--resume", str(cut), "--quiet"])
+
+
+class WritesAFile:
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.path}",))
+
+
+@pytest.mark.parametrize("how", ["torch.save", "pickle"])
+def test_crafted_pickle_checkpoint_is_refused(runs, tmp_path, capsys, how):
+    cut, marker = cut_copy(runs, tmp_path), tmp_path / "pwned"
+    (cut / "checkpoint.prev.pt").unlink()
+    with open(cut / "checkpoint.pt", "wb") as f:
+        if how == "torch.save":
+            torch.save({"q": WritesAFile(marker)}, f)
+        else:
+            pickle.dump({"q": WritesAFile(marker)}, f, protocol=2)
+    line = one_line_exit(capsys, ["--resume", str(cut), "--quiet"])
+    assert "checkpoint.pt" in line and "refused" in line
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("edit, key", [({"alpha": 0.5}, "alpha"), ({"episodes": "many"}, "episodes"),
+                                        ({"env": {"obs_model": "cartesian"}}, "env.obs_model")])
+def test_edited_config_is_refused_naming_the_key(runs, tmp_path, capsys, edit, key):
+    cut = cut_copy(runs, tmp_path)
+    cfg = json.loads((cut / "config.json").read_text())
+    for k, v in edit.items():
+        cfg[k] = {**cfg[k], **v} if isinstance(v, dict) else v
+    (cut / "config.json").write_text(json.dumps(cfg))
+    assert repr(key) in one_line_exit(capsys, ["--resume", str(cut), "--quiet"])
+
+
+def test_config_file_with_resume_is_refused(runs, tmp_path, capsys):
+    cut = cut_copy(runs, tmp_path)
+    (tmp_path / "c.yaml").write_text("alpha: 0.5\n")
+    assert "--config" in one_line_exit(capsys, ["--resume", str(cut), "--config", str(tmp_path / "c.yaml")])
+
+
+@pytest.mark.parametrize("text", ["", "{\"filter\": \"pf\", \"epis", "not json at all"])
+def test_broken_config_is_one_line_naming_the_file(runs, tmp_path, capsys, text):
+    cut = cut_copy(runs, tmp_path)
+    (cut / "config.json").write_text(text)
+    assert "config.json" in one_line_exit(capsys, ["--resume", str(cut), "--quiet"])
+
+
+def test_new_run_into_another_run_is_refused_unless_overwrite(runs, tmp_path, capsys):
+    cut = cut_copy(runs, tmp_path)
+    before = (cut / "config.json").read_text()
+    assert "--overwrite" in one_line_exit(capsys, [*TINY, "--out", str(cut)])
+    assert (cut / "config.json").read_text() == before
+    argv = [*TINY, "--episodes", "40", "--checkpoint-every", "20", "--out", str(cut), "--overwrite"]
+    assert qtable.main(argv)["episodes"] == 40
+
+
+# ---- bad command lines -----------------------------------------------------------------------
+@pytest.mark.parametrize("argv, words", [
+    (["--filter", "foo"], "--filter"),
+    (["--episodes", "0"], "--episodes"),
+    (["--obs-sigma", "-0.1"], "--obs-sigma"),
+    (["--range-sigma", "nan"], "--range-sigma"),
+    (["--num-envs", "two"], "--num-envs"),
+    (["--gamma", "1.5"], "--gamma"),
+    (["--threads", "-1"], "--threads"),
+    (["--seed", "-1"], "--seed"),
+    (["--seed", str(2**31)], "--seed"),
+    (["--seed", "1" * 40], "--seed"),
+    (["--device", "cuda"], "cuda"),
+    (["--device", "mps"], "mps"),
+    (["--device", "tpu"], "--device"),
+    (["--resume", "/nonexistent/run"], "/nonexistent/run"),
 ])
-def test_bad_cli_values_exit_with_one_line(argv):
-    with pytest.raises(SystemExit) as info:
-        qtable.main(argv)
-    message = info.value.code
-    assert isinstance(message, str) and "\n" not in message and "error" in message
+def test_bad_cli_values_exit_2_with_one_line(capsys, tmp_path, monkeypatch, argv, words):
+    monkeypatch.chdir(tmp_path)
+    assert words in one_line_exit(capsys, [*argv, "--episodes", "10"] if argv[0] != "--episodes" else argv)
+    assert list(tmp_path.iterdir()) == []  # nothing written (the default --out is under runs/)
 
 
-def test_unwritable_out_exits_with_one_line(tmp_path):
+@pytest.mark.parametrize("text, words", [
+    ("episodes: [1, 2\n", "not valid YAML"),
+    ("- a list\n", "mapping"),
+    ("alpha: fast\n", "'alpha'"),
+    ("no_such_key: 1\n", "'no_such_key'"),
+    ("env: {obs_sigma: -1.0}\n", "obs_sigma"),
+    ("seed: -5\n", "seed"),
+    ("threads: -1\n", "threads"),
+    ("confidence: 1.5\n", "confidence"),
+    ("device: cuda\n", "cuda"),
+])
+def test_bad_config_file_exits_2_with_one_line(capsys, tmp_path, text, words):
+    (tmp_path / "c.yaml").write_text(text)
+    line = one_line_exit(capsys, ["--config", str(tmp_path / "c.yaml"), "--out", str(tmp_path / "run")])
+    assert words in line
+    assert not (tmp_path / "run").exists()
+
+
+def test_config_file_sets_the_defaults_and_flags_win(tmp_path):
+    (tmp_path / "c.yaml").write_text("episodes: 30\nnum_envs: 8\neval_episodes: 10\nalpha: 0.25\nfigures: false\n")
+    qtable.main(["--config", str(tmp_path / "c.yaml"), "--filter", "none", "--alpha", "0.5", "--quiet",
+                 "--out", str(tmp_path / "run")])
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert (cfg["episodes"], cfg["num_envs"], cfg["alpha"]) == (30, 8, 0.5)
+
+
+@pytest.mark.parametrize("make_out", ["file", "under-a-file"])
+def test_out_that_cannot_be_a_directory_exits_2(capsys, tmp_path, make_out):
     blocker = tmp_path / "a-file"
     blocker.write_text("")
-    with pytest.raises(SystemExit) as info:
-        qtable.main(["--out", str(blocker / "run"), "--episodes", "10"])
-    assert isinstance(info.value.code, str) and "\n" not in info.value.code and "--out" in info.value.code
+    out = blocker if make_out == "file" else blocker / "run"
+    assert "--out" in one_line_exit(capsys, ["--out", str(out), "--episodes", "10"])
 
 
-def test_cli_error_has_no_traceback():
-    proc = subprocess.run([sys.executable, "-m", "trainers.qtable", "--filter", "foo"], capture_output=True,
-                          text=True, cwd=Path(__file__).resolve().parents[1])
-    assert proc.returncode != 0
+def test_cli_error_has_exit_code_2_and_no_traceback():
+    proc = subprocess.run([sys.executable, "-m", "trainers.qtable", "--device", "cuda:7"], capture_output=True,
+                          text=True, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"})
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "Traceback" not in proc.stderr and "--filter" in lines[0]
-
-
-def test_compare_and_sweep_write_tables_and_figures(tmp_path):
-    common = ["--episodes", "100", "--num-envs", "32", "--eval-episodes", "20", "--seeds", "1", "--quiet"]
-    qtable.main(["compare", "--filters", "none", "kf", "--out", str(tmp_path / "cmp"), *common])
-    text = (tmp_path / "cmp" / "compare.md").read_text()
-    assert "paper: with PF" in text and "66.98%" in text and "Kalman filter" in text
-    for name in ("learning_curves.png", "late_phase.png", "paths.png"):
-        assert (tmp_path / "cmp" / name).stat().st_size > 1000
-    qtable.main(["sweep", "--filters", "none", "--out", str(tmp_path / "sweep"), *common])
-    sweep = (tmp_path / "sweep" / "sweep.md").read_text()
-    assert "Cartesian 1.0" in sweep and "radar" in sweep
-    assert (tmp_path / "sweep" / "sweep.png").stat().st_size > 1000
-
-
-def test_node_index_adds_the_next_node_to_the_state():
-    cfg = {**qtable.default_config(), "node_index": True, "filter": "none"}
-    env = qtable.make_env(cfg, 2, 0)
-    assert qtable.table_shape(cfg, env) == (51, 51, env.num_nodes, env.num_actions)
-    obs = torch.tensor([[3.0, 3.0], [3.0, 3.0]])
-    idx = qtable.state_index(obs, torch.tensor([0, 5]), env, cfg)
-    assert idx[0] != idx[1] and int(idx.max()) < 51 * 51 * env.num_nodes
+    assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr and "cuda:7" in lines[0]

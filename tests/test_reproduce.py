@@ -1,10 +1,9 @@
 """Tests of trainers.reproduce: one tiny end-to-end reproduction (every stage, the report, the figures), its
-reuse on a second call, continuation after an interrupted stage, bad input, and the statistics it uses."""
+reuse on a second call, an interrupted unit resumed, a report over stages run separately, and bad input."""
 
 from __future__ import annotations
 
 import json
-import math
 import re
 import subprocess
 import sys
@@ -15,7 +14,8 @@ import pytest
 from trainers import reproduce
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-VERDICTS = ("supported", "not supported", "inconclusive", "not tested")
+VERDICTS = {"supported", "contradicted", "inconclusive", "not tested"}
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -25,131 +25,134 @@ def tiny(tmp_path_factory):
     return out, report
 
 
-def _stage_markers(out: Path) -> dict:
-    return {s: json.loads((out / s / "STAGE.json").read_text()) for s in reproduce.STAGES}
+def units(out: Path) -> dict:
+    return {u["name"]: u for u in json.loads((out / "units.json").read_text())["units"]}
+
+
+def test_every_unit_ran_and_is_recorded(tiny):
+    out, _ = tiny
+    recorded = units(out)
+    stages = {u["meta"]["stage"] for u in recorded.values()}
+    assert stages == {"qtable", "sweep", "neat", "dqn"}
+    qtable = [u for u in recorded.values() if u["meta"]["stage"] == "qtable"]
+    assert sorted((u["meta"]["filter"], u["meta"]["seed"]) for u in qtable) == [
+        (f, s) for f in ("kf", "none", "pf") for s in (0, 1)]
+    for u in recorded.values():
+        assert u["status"] in ("done", "failed")
+        if u["status"] == "done":
+            assert (out / u["out"] / "metrics.json").is_file()
+    assert all(u["status"] == "done" for u in recorded.values() if u["meta"]["stage"] in ("qtable", "sweep"))
 
 
 def test_report_holds_every_table_with_numbers(tiny):
     out, report = tiny
     assert report == out / "REPORT.md"
     text = report.read_text()
-    assert "tiny" in text and "NOT the paper-scale" in text
-    for heading in ("Table 1", "Table 2", "Q-learning success against noise", "NEAT", "DQN",
-                    "conclusions, checked", "Machine, versions"):
+    assert "`tiny` run" in text and "NOT the paper-scale" in text
+    for heading in ("Headline", "Table 1", "Table 2", "success against noise", "NEAT", "DQN", "conclusions, checked",
+                    "Machine, versions"):
         assert heading in text, heading
-    # the paper's numbers sit beside ours
     for paper_value in ("66.98%", "32.85%", "0.016", "0.69"):
         assert paper_value in text
     table1 = text.split("### Table 1")[1].split("### Table 2")[0]
     for arm in ("no filter", "Kalman filter", "particle filter"):
         row = next(line for line in table1.splitlines() if line.startswith(f"| {arm} |"))
         cells = [c.strip() for c in row.strip("|").split("|")][1:]
-        assert len(cells) == 8 and all(re.match(r"-?\d", c) for c in cells), row
-    table2 = text.split("### Table 2")[1].split("###")[0]
+        assert cells[0] == "2" and len(cells) == 9 and all(re.match(r"-?\d", c) for c in cells), row
+        assert "(n=1)" not in row  # two seeds: intervals over seeds
+    table2 = text.split("### Table 2")[1].split("##")[0]
     assert len(re.findall(r"\| (no filter|Kalman filter|particle filter) \| \d+\.\d%", table2)) == 3
-    # two seeds in the Q-learning stage: intervals over seeds, not n=1
-    assert "[" in table1 and "(n=1)" not in table1
-    # versions and the machine
-    for name in ("python", "torch", "torchrl", "tensordict", "neat-python"):
+    for name in ("python", "torch", "torchrl", "tensordict", "neat-python", "scipy"):
         assert name in text.split("Machine, versions")[1]
 
 
-def test_claim_verdicts_are_computed(tiny):
+def test_claims_carry_their_data_and_verdicts(tiny):
     out, _ = tiny
-    data = json.loads((out / "reproduce.json").read_text())
-    claims = data["claims"]
-    assert len(claims) >= 8
-    assert all(c["verdict"].startswith(VERDICTS) for c in claims)
-    assert any(c["claim"].startswith("Q-learning: filtering raises the success rate") for c in claims)
-    assert any("robust at elevated noise" in c["claim"] for c in claims)
-    # each evidence carries numbers
-    measured = [c for c in claims if not c["verdict"].startswith("not tested") and not c["claim"].startswith("Both")]
-    assert all(re.search(r"\d", c["evidence"]) for c in measured)
+    data = json.loads((out / "report.json").read_text())
+    claims = {c["id"]: c for c in data["claims"]}
+    assert {"qtable.success", "qtable.late_cv", "qtable.early_cv", "dqn.plugs_in", "neat.paths"} <= set(claims)
+    assert all(c["verdict"] in VERDICTS for c in claims.values())
+    success = claims["qtable.success"]
+    assert (success["a"]["arm"], success["b"]["arm"], success["a"]["n"]) == ("pf", "none", 2)
+    assert success["difference"]["paired"] and success["difference"]["diff"] == pytest.approx(
+        success["a"]["mean"] - success["b"]["mean"])
+    assert claims["qtable.late_cv"]["higher_is_better"] is False
+    assert claims["qtable.early_cv"]["a"]["arm"] == "none"  # the paper's text: the unfiltered CV is the higher
 
 
 def test_figures_exist_and_are_pngs(tiny):
     out, report = tiny
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report.read_text())
-    for must in ("qtable/learning_curves.png", "qtable/late_phase.png", "qtable/paths.png", "sweep/sweep.png",
-                 "neat/retest.png", "dqn/compare.png"):
+    for must in ("figures/qtable_learning_curves.png", "figures/qtable_late_phase.png", "figures/qtable_paths.png",
+                 "figures/sweep.png", "figures/dqn_compare.png"):
         assert must in links
-    assert any(link.startswith("neat/fitness-") for link in links)
     for link in links:
         data = (out / link).read_bytes()
         assert data[:8] == PNG_MAGIC and len(data) > 1000, link
 
 
-def test_second_call_reuses_every_stage(tiny, capsys):
+def test_second_call_reuses_every_finished_unit(tiny):
     out, _ = tiny
-    before = _stage_markers(out)
-    metrics = out / "qtable" / "none-s0" / "metrics.json"
+    before = units(out)
+    metrics = out / next(u["out"] for u in before.values() if u["meta"]["stage"] == "qtable") / "metrics.json"
     mtime = metrics.stat().st_mtime_ns
-    capsys.readouterr()
     reproduce.main(["--scale", "tiny", "--out", str(out), "--quiet"])
-    printed = capsys.readouterr().out
-    for stage in reproduce.STAGES:
-        assert f"stage {stage}: reused" in printed
-    assert _stage_markers(out) == before
+    after = units(out)
+    assert all(after[n]["status"] == "reused" for n, u in before.items() if u["status"] == "done")
     assert metrics.stat().st_mtime_ns == mtime
-    assert "| reused |" in (out / "REPORT.md").read_text()
+    assert "| qtable | 6 | 6 | 0 | 6 | 0 |" in (out / "REPORT.md").read_text()
 
 
-def test_interrupted_stage_continues_with_its_finished_units(tiny, capsys):
+def test_interrupted_unit_resumes_from_its_checkpoint(tiny):
     out, _ = tiny
-    dqn = out / "dqn"
-    kept = (dqn / "none-seed0" / "UNIT.json").read_text()
-    (dqn / "STAGE.json").unlink()  # as if the process died inside the dqn stage ...
-    (dqn / "pf-seed0" / "UNIT.json").unlink()  # ... before its pf run was marked done
-    capsys.readouterr()
-    reproduce.main(["--scale", "tiny", "--out", str(out), "--quiet", "--stages", "dqn"])
-    printed = capsys.readouterr().out
-    assert "unit dqn none seed 0: reused" in printed and "unit dqn pf seed 0: start" in printed
-    assert (dqn / "none-seed0" / "UNIT.json").read_text() == kept
-    assert (dqn / "STAGE.json").is_file() and (dqn / "pf-seed0" / "UNIT.json").is_file()
+    unit = units(out)["qtable/pf-s1"]
+    run = out / unit["out"]
+    (run / "metrics.json").unlink()  # as if the process died after its last checkpoint
+    reproduce.main(["--scale", "tiny", "--out", str(out), "--quiet", "--stages", "qtable"])
+    after = units(out)
+    assert after["qtable/pf-s1"]["status"] == "done"
+    assert all(u["status"] == "reused" for n, u in after.items() if n != "qtable/pf-s1" and
+               u["meta"]["stage"] == "qtable")
+    assert f"--resume {run}" in (run / "unit.log").read_text()
+    # the stages not run this time keep their records, so the report still covers them
+    assert {u["meta"]["stage"] for u in after.values() if u["status"] == "earlier"} == {"sweep", "neat", "dqn"}
+    assert "## 4. DQN" in (out / "REPORT.md").read_text() and "Stage not run" not in (out / "REPORT.md").read_text()
+
+
+def test_help_hides_the_test_scale(capsys):
+    with pytest.raises(SystemExit):
+        reproduce.main(["--help"])
+    text = capsys.readouterr().out
+    assert "quick" in text and "tiny" not in text
 
 
 @pytest.mark.parametrize("argv, words", [
     (["--seeds", "0"], "--seeds"),
     (["--seeds", "two"], "--seeds"),
+    (["--seed", "-1"], "--seed"),
+    (["--workers", "-1"], "--workers"),
+    (["--scale", "huge"], "--scale"),
+    (["--stages", "bogus"], "--stages"),
     (["--quick", "--scale", "paper"], "--quick"),
 ])
-def test_bad_flags_exit_with_one_line(argv, words):
+def test_bad_flags_exit_2_with_one_line(capsys, tmp_path, argv, words):
     with pytest.raises(SystemExit) as exc:
-        reproduce.main(argv)
-    message = str(exc.value.code)
-    assert words in message and "\n" not in message
+        reproduce.main([*argv, "--out", str(tmp_path / "results")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(err) == 1 and words in err[0]
+    assert not (tmp_path / "results").exists()
 
 
-def test_unwritable_out_exits_with_one_line(tmp_path):
+def test_out_that_is_a_file_exits_2(capsys, tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("")
     with pytest.raises(SystemExit) as exc:
-        reproduce.main(["--scale", "tiny", "--out", str(blocker / "results")])
-    assert "cannot write to --out" in str(exc.value.code)
+        reproduce.main(["--scale", "tiny", "--out", str(blocker)])
+    assert exc.value.code == 2 and "--out" in capsys.readouterr().err
 
 
-def test_cli_bad_input_prints_no_traceback():
+def test_cli_bad_input_exit_code_2_no_traceback():
     proc = subprocess.run([sys.executable, "-m", "trainers.reproduce", "--seeds", "0"], capture_output=True,
-                          text=True, cwd=Path(reproduce.__file__).resolve().parents[1])
-    assert proc.returncode != 0
+                          text=True, cwd=ROOT)
+    assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
-
-
-@pytest.mark.parametrize("df, expected", [(1, 12.7062), (2, 4.3027), (4, 2.7764), (30, 2.0423)])
-def test_t_quantile_matches_the_table(df, expected):
-    assert reproduce.t_quantile(0.975, df) == pytest.approx(expected, abs=2e-3)
-
-
-def test_mean_ci_and_verdict():
-    one = reproduce.mean_ci([0.5])
-    assert one["n"] == 1 and one["lo"] is None
-    s = reproduce.mean_ci([1.0, 2.0, 3.0])
-    assert s["mean"] == pytest.approx(2.0)
-    assert s["hi"] - s["mean"] == pytest.approx(reproduce.t_quantile(0.975, 2) / math.sqrt(3))
-    assert reproduce.mean_ci([0.9, 1.0], bounds=(0.0, 1.0))["hi"] == 1.0
-    high, low = reproduce.mean_ci([10.0, 10.1, 9.9]), reproduce.mean_ci([1.0, 1.1, 0.9])
-    assert reproduce.verdict(high, low) == "supported"
-    assert reproduce.verdict(low, high) == "not supported"
-    assert reproduce.verdict(low, high, higher_is_better=False) == "supported"
-    assert reproduce.verdict(high, high).startswith("inconclusive")
-    assert reproduce.verdict(one, high).startswith("inconclusive")

@@ -89,6 +89,9 @@ def test_checkpoint_falls_back_to_the_previous_one(tmp_path, capsys):
     run.file("checkpoint.pt").write_bytes(b"\x00" * 10)
     assert int(run.load_checkpoint()["step"]) == 1
     assert "previous checkpoint" in capsys.readouterr().err
+    run.save_checkpoint({"step": torch.tensor(3)})  # the broken file is dropped, the intact one stays the fallback
+    assert int(run.load_tensors("checkpoint.prev.pt")["step"]) == 1
+    assert int(run.load_checkpoint()["step"]) == 3
 
 
 def test_edited_config_is_refused_naming_the_key(tmp_path):
@@ -177,12 +180,13 @@ def test_writable_dir_refuses_a_file(tmp_path, capsys):
     assert exit_.value.code == 2 and "is a file" in capsys.readouterr().err
 
 
-def test_json_is_atomic_and_refuses_nan(tmp_path):
+def test_json_is_atomic_and_writes_undefined_numbers_as_null(tmp_path):
     from trainers.rundir import write_json
 
-    write_json(tmp_path / "m.json", {"a": 1})
-    with pytest.raises(ValueError):
-        write_json(tmp_path / "m.json", {"a": float("nan")})
-    assert json.loads((tmp_path / "m.json").read_text()) == {"a": 1}
+    write_json(tmp_path / "m.json", {"a": 1, "b": [float("nan"), 2.0], "c": {"d": float("-inf")}})
+    assert json.loads((tmp_path / "m.json").read_text()) == {"a": 1, "b": [None, 2.0], "c": {"d": None}}
+    with pytest.raises(TypeError):
+        write_json(tmp_path / "m.json", {"a": object()})
+    assert json.loads((tmp_path / "m.json").read_text())["a"] == 1
     assert [p.name for p in tmp_path.iterdir()] == ["m.json"]
     assert os.path.getsize(tmp_path / "m.json") > 0

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from trainers.rundir import METRICS, RunDir, RunError
+from trainers.rundir import METRICS, RunDir, RunError, json_ready
 
 TRAINERS = ("qtable", "neat", "dqn")
 
@@ -149,3 +149,177 @@ def unit_metrics(unit: Unit) -> dict:
 
 
 __all__ = ["Unit", "run_unit", "run_units", "unit_metrics", "RunError"]
+
+
+# ---- qtable experiments
+def _qtable_grid() -> dict:
+    import configs
+
+    cfg = configs.load("qtable")
+    return {"compare": cfg["compare"], "sweep": cfg["sweep"]}
+
+
+def qtable_compare_units(out: Path | str, seeds: list[int] | None = None, filters: list[str] | None = None,
+                         flags: list[str] = ()) -> list[Unit]:
+    """The Q-learning arms side by side (the paper's Tables 1-2): one unit per filter and seed,
+    ``out/<filter>-s<seed>``, each ``python -m trainers.qtable --filter F --seed S <flags>``. Filters and the
+    number of seeds default to ``compare`` in ``configs/qtable.yaml``."""
+    grid = _qtable_grid()["compare"]
+    seeds = list(range(grid["seeds"])) if seeds is None else list(seeds)
+    return [Unit(f"qtable/{f}-s{s}", "qtable", ["--filter", f, "--seed", str(s), "--no-figures", *flags],
+                 Path(out) / f"{f}-s{s}", {"stage": "qtable", "filter": f, "seed": s})
+            for f in (filters or grid["filters"]) for s in seeds]
+
+
+def qtable_sweep_units(out: Path | str, seeds: list[int] | None = None, filters: list[str] | None = None,
+                       flags: list[str] = ()) -> list[Unit]:
+    """Greedy success against noise: every filter at each Cartesian sigma of ``sweep`` in
+    ``configs/qtable.yaml`` and under the radar model, one unit per level, filter and seed
+    (``out/<level>-<filter>-s<seed>``); ``meta["level"]`` names the level, in the sweep's order."""
+    grid = _qtable_grid()["sweep"]
+    seeds = list(range(grid["seeds"])) if seeds is None else list(seeds)
+    levels = [(f"cart{s:g}", f"Cartesian {s:g}", ["--obs-model", "cartesian", "--obs-sigma", str(s)])
+              for s in grid["cartesian_sigmas"]]
+    if grid["radar"]:
+        levels.append(("radar", "radar", ["--obs-model", "radar"]))
+    return [Unit(f"sweep/{tag}-{f}-s{s}", "qtable", ["--filter", f, "--seed", str(s), "--no-figures", *flags, *lv],
+                 Path(out) / f"{tag}-{f}-s{s}", {"stage": "sweep", "level": name, "filter": f, "seed": s})
+            for tag, name, lv in levels for f in (filters or grid["filters"]) for s in seeds]
+
+
+# ---- neat experiments
+def neat_sweep_units(out: Path | str, seeds: list[int] | None = None, levels: list[list[float]] | None = None,
+                     filters: list[str] | None = None, flags: list[str] = ()) -> list[Unit]:
+    """NEAT with and without the filter over noise levels (the paper's NEAT figures): one unit per
+    ``(angle deg, distance px)`` level, filter and seed, ``out/<filter>-a<angle>-d<distance>-s<seed>``, each
+    ``python -m trainers.neat --filter F --angle-noise A --distance-noise D --seed S <flags>`` (its winner is
+    re-tested at the training noise and at the higher re-test noise). Defaults: ``sweep`` in ``configs/neat.yaml``."""
+    import configs
+
+    grid = configs.load("neat")["sweep"]
+    units = []
+    for a, d in levels or grid["noise_levels"]:
+        for f in filters or grid["filters"]:
+            for s in grid["seeds"] if seeds is None else seeds:
+                tag = f"{f}-a{a:g}-d{d:g}-s{s}"
+                argv = ["--filter", f, "--angle-noise", str(a), "--distance-noise", str(d), "--seed", str(s),
+                        "--quiet", "--no-plots", *flags]
+                units.append(Unit(f"neat/{tag}", "neat", argv, Path(out) / tag,
+                                  {"stage": "neat", "level": f"{a:g}/{d:g}", "angle_noise": a, "distance_noise": d,
+                                   "filter": f, "seed": s}))
+    return units
+
+
+def neat_sweep_table(units: list[Unit], results: dict[str, dict] | None = None) -> list[dict]:
+    """Per noise level and filter, over the finished units' ``metrics.json``: the mean and t interval
+    (``trainers.stats.mean_ci``) of the best and mean fitness at the last generation and of the winners'
+    re-test returns at the training and the higher noise. Units that failed are counted in ``failed``."""
+    from trainers.stats import mean_ci as _mean_ci
+
+    def mean_ci(values):  # an interval over one run is None
+        return json_ready(_mean_ci(values))
+
+    groups: dict[tuple, dict] = {}
+    for u in units:
+        key = (u.meta["level"], u.meta["filter"])
+        group = groups.setdefault(key, {"level": key[0], "filter": key[1], "angle_noise": u.meta["angle_noise"],
+                                        "distance_noise": u.meta["distance_noise"], "metrics": [], "failed": 0})
+        ok = results is None or results[u.name]["status"] != "failed"
+        if ok and RunDir(u.out).finished():
+            group["metrics"].append(unit_metrics(u))
+        else:
+            group["failed"] += 1
+    rows = []
+    for g in groups.values():
+        ms = g.pop("metrics")
+        rows.append(g | {"runs": len(ms), "best": mean_ci([m["best"] for m in ms]),
+                         "mean": mean_ci([m["mean"] for m in ms]),
+                         "retest_trained": mean_ci([m["retest"]["trained"]["mean"] for m in ms]),
+                         "retest_higher": mean_ci([m["retest"]["higher"]["mean"] for m in ms]),
+                         "higher_noise": [ms[0]["retest"]["higher"][k] for k in ("angle_noise", "distance_noise")]
+                         if ms else None})
+    return rows
+
+
+def neat_sweep(out: Path | str, seeds: list[int] | None = None, levels: list[list[float]] | None = None,
+               filters: list[str] | None = None, flags: list[str] = (), workers: int = 0, address: str | None = None,
+               progress: bool = True) -> dict:
+    """Run :func:`neat_sweep_units` (finished units reused), then write ``out/sweep.json`` (the units' status and
+    :func:`neat_sweep_table`), a fitness figure per level (``fitness-a<A>-d<D>.png``) and ``retest.png``."""
+    from trainers import plots
+    from trainers.rundir import write_json
+
+    units = neat_sweep_units(out, seeds, levels, filters, flags)
+    results = run_units(units, workers=workers, address=address, progress=progress)
+    table = neat_sweep_table(units, results)
+    done = [u for u in units if results[u.name]["status"] != "failed"]
+    by_level: dict[str, dict[str, list[Path]]] = {}
+    for u in done:
+        by_level.setdefault(u.meta["level"], {}).setdefault(u.meta["filter"], []).append(u.out)
+    for u in {u.meta["level"]: u for u in done}.values():
+        a, d = u.meta["angle_noise"], u.meta["distance_noise"]
+        plots.neat_fitness(by_level[u.meta["level"]], Path(out) / f"fitness-a{a:g}-d{d:g}.png",
+                           title=f"NEAT with and without the filter, noise {a:g} deg / {d:g} px")
+    if by_level:
+        plots.neat_retest(by_level, Path(out) / "retest.png")
+    summary = {"units": {n: {k: r[k] for k in ("status", "error", "wall_s")} for n, r in results.items()},
+               "table": table}
+    write_json(Path(out) / "sweep.json", summary)
+    return summary
+
+
+# ---- dqn experiments
+def dqn_compare_units(out: Path | str, seeds: list[int] | None = None, filters: list[str] | None = None,
+                      flags: list[str] = ()) -> list[Unit]:
+    """TorchRL's DQN with each filter in the env's transform stack: one unit per filter and seed,
+    ``out/<filter>-s<seed>``, each ``python -m trainers.dqn --filter F --seed S <flags>``. Filters and the
+    number of seeds default to ``compare`` in ``configs/dqn.yaml``."""
+    import configs
+
+    grid = configs.load("dqn")["compare"]
+    seeds = list(range(grid["seeds"])) if seeds is None else list(seeds)
+    return [Unit(f"dqn/{f}-s{s}", "dqn", ["--filter", f, "--seed", str(s), "--quiet", "--no-figures", *flags],
+                 Path(out) / f"{f}-s{s}", {"stage": "dqn", "filter": f, "seed": s})
+            for f in (filters or grid["filters"]) for s in seeds]
+
+
+def dqn_compare_table(units: list[Unit], results: dict[str, dict] | None = None) -> list[dict]:
+    """Per filter, over the finished units' ``metrics.json``: the greedy success rate (t interval over seeds, and
+    the Wilson interval of all evaluation episodes pooled), the greedy return and the observation RMSE."""
+    from trainers.stats import mean_ci, wilson_interval
+
+    def ci(values):  # an interval over one run is None
+        return json_ready(mean_ci(values))
+
+    rows = []
+    for f in dict.fromkeys(u.meta["filter"] for u in units):
+        mine = [u for u in units if u.meta["filter"] == f]
+        ms = [unit_metrics(u) for u in mine if (results is None or results[u.name]["status"] != "failed")
+              and RunDir(u.out).finished()]
+        k, n = sum(m["successes"] for m in ms), sum(m["episodes"] for m in ms)
+        rows.append({"filter": f, "runs": len(ms), "failed": len(mine) - len(ms),
+                     "success": ci([m["success_rate"] for m in ms]), "successes": k, "episodes": n,
+                     "pooled_ci": list(wilson_interval(k, n)) if n else None,
+                     "return": ci([m["mean_return"] for m in ms]), "obs_rmse": ci([m["obs_rmse"] for m in ms])})
+    return rows
+
+
+def dqn_compare(out: Path | str, seeds: list[int] | None = None, filters: list[str] | None = None,
+                flags: list[str] = (), workers: int = 0, address: str | None = None, progress: bool = True) -> dict:
+    """Run :func:`dqn_compare_units` (finished units reused), then write ``out/compare.json`` (the units' status
+    and :func:`dqn_compare_table`) and ``out/compare.png``."""
+    from trainers import plots
+    from trainers.rundir import write_json
+
+    units = dqn_compare_units(out, seeds, filters, flags)
+    results = run_units(units, workers=workers, address=address, progress=progress)
+    arms: dict[str, list[Path]] = {}
+    for u in units:
+        if results[u.name]["status"] != "failed":
+            arms.setdefault(u.meta["filter"], []).append(u.out)
+    if arms:
+        plots.dqn_compare_figure(arms, Path(out) / "compare.png")
+    summary = {"units": {n: {k: r[k] for k in ("status", "error", "wall_s")} for n, r in results.items()},
+               "table": dqn_compare_table(units, results)}
+    write_json(Path(out) / "compare.json", summary)
+    return summary

@@ -54,9 +54,22 @@ def atomic_write_text(path: Path, text: str) -> None:
     _replace_from_temp(path, lambda tmp: tmp.write_text(text))
 
 
+def json_ready(obj: Any) -> Any:
+    """``obj`` with every NaN or infinite float replaced by ``None``: JSON has no such numbers, and an
+    undefined value (an interval over one seed, a CV of a zero mean) is written as ``null``, never as text
+    that other JSON readers refuse."""
+    if isinstance(obj, float):
+        return obj if obj == obj and obj not in (float("inf"), float("-inf")) else None
+    if isinstance(obj, dict):
+        return {k: json_ready(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_ready(v) for v in obj]
+    return obj
+
+
 def write_json(path: Path, obj: Any) -> None:
-    """``obj`` as JSON (NaN and inf refused: JSON has no such numbers), atomically."""
-    atomic_write_text(path, json.dumps(obj, indent=1, allow_nan=False) + "\n")
+    """``obj`` as JSON, atomically; NaN and infinities become ``null`` (:func:`json_ready`)."""
+    atomic_write_text(path, json.dumps(json_ready(obj), indent=1, allow_nan=False) + "\n")
 
 
 def read_json(path: Path) -> Any:
@@ -211,6 +224,7 @@ class RunDir:
 
     def __init__(self, path: Path | str):
         self.path = Path(path)
+        self._latest_broken = False  # set when a load fell back to the previous checkpoint
 
     def __repr__(self) -> str:
         return f"RunDir({str(self.path)!r})"
@@ -280,7 +294,10 @@ class RunDir:
     def save_checkpoint(self, state: dict) -> None:
         """Save ``state`` (data only) with the run's config inside; the previous checkpoint becomes the fallback."""
         state = {**state, "config": self.read_json(CONFIG)}
-        if self.file(CHECKPOINT).is_file():
+        if self._latest_broken:  # the broken latest file must not replace the intact fallback
+            self.file(CHECKPOINT).unlink(missing_ok=True)
+            self._latest_broken = False
+        elif self.file(CHECKPOINT).is_file():
             os.replace(self.file(CHECKPOINT), self.file(PREVIOUS))
         self.save_tensors(CHECKPOINT, state)
 
@@ -294,6 +311,7 @@ class RunDir:
             if not self.file(PREVIOUS).is_file():
                 raise
             state = self.load_tensors(PREVIOUS, map_location)
+            self._latest_broken = True
             print(f"warning: {latest}; resuming from the previous checkpoint {self.file(PREVIOUS)}", file=sys.stderr)
         if not isinstance(state, dict) or "config" not in state:
             raise RunError(f"{self.file(CHECKPOINT)}: not a checkpoint of this project (no config inside)")

@@ -1,0 +1,26 @@
+# The NEAT trainer's own settings (paper Sec. "Car Navigation (NEAT)"); neat-python's settings are in
+# the neat-python config file named here, and the task's numbers (track, radars, noise, steps, the
+# filters' particle counts) in the task config. Every key but max_generations and sweep is a flag of
+# `python -m trainers.neat` (underscores as dashes) and can be set with --config FILE.
+task: car                    # the task config (configs/car.yaml) this trainer runs on
+neat_config: neat.ini        # neat-python's config file: a name in configs/ or a path
+filter: none                 # none | pf
+pf_model: radar              # the filter's model: radar (one PF per radar, the paper's) | pose (localisation)
+track: default               # a built-in track name or a PNG map
+generations: 20
+max_generations: 40          # the paper's upper bound on --generations
+episodes_per_genome: 3       # a genome's fitness is its mean return over this many episodes (own noise draws)
+dtype: float64               # of the batched networks
+device: cpu
+threads: 1                   # torch CPU threads (0: torch's default); the per-step tensors are small
+seed: 0
+# the winner re-tested after training, at the training noise and at this higher noise
+retest_angle_noise: 30.0     # deg
+retest_distance_noise: 75.0  # px
+retest_episodes: 20
+# the sweep (python -m trainers.experiments neat-sweep): every filter at every (angle deg, distance px)
+# noise level over the paper's range (angle 0-20 deg, distance 0-50 px), for every seed
+sweep:
+  noise_levels: [[0, 0], [10, 25], [20, 50]]
+  filters: [none, pf]
+  seeds: [0, 1, 2]

@@ -1,0 +1,179 @@
+"""Tests of the report on constructed data: verdicts on a clear effect, a clear reverse effect and pure noise
+(over seeds, paired, and over evaluation episodes with one seed), claims combined by id, the rendered tables,
+a unit whose metrics file is broken; and the phase statistics (mean, variance, CV, sliding mean) against
+values computed by hand."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from trainers import qtable, report, stats
+
+
+# ---- constructed reproductions ---------------------------------------------------------------
+def phase(cv: float, mean: float = 100.0) -> dict:
+    std = cv * abs(mean)
+    return {"n": 100, "mean": mean, "variance": std**2, "std": std, "cv": cv, "cv_meaningful": True,
+            "min": mean - std, "max": mean + std}
+
+
+def fake_run(out: Path, arm: str, seed: int, success: float, late_cv: float = 0.1, episodes: int = 1000) -> dict:
+    """A Q-learning unit's run directory holding only what the report reads."""
+    name = f"{arm}-s{seed}"
+    run = out / "qtable" / name
+    run.mkdir(parents=True)
+    k = round(success * episodes)
+    config = {"seed": seed, "filter": arm, "episodes": 300, "num_particles": 10, "num_envs": 8,
+              "eval_episodes": episodes, "window": 50,
+              "env": {"obs_model": "radar", "range_sigma": 0.07, "bearing_sigma": 0.05, "obs_sigma": 0.07}}
+    late = {"raw": phase(late_cv), "sliding_mean": phase(late_cv / 2), "train_success_rate": 0.5}
+    metrics = {"phases": {"early": {"raw": phase(0.7), "sliding_mean": phase(0.3), "train_success_rate": 0.1},
+                          "late": late},
+               "eval": {"success_rate": k / episodes, "successes": k, "episodes": episodes,
+                        "ci95": list(stats.wilson_interval(k, episodes))},
+               "random_policy": {"success_rate": 0.002}}
+    (run / "config.json").write_text(json.dumps(config))
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    return {"name": f"qtable/{name}", "trainer": "qtable", "out": f"qtable/{name}",
+            "meta": {"stage": "qtable", "filter": arm, "seed": seed}, "status": "done", "error": None, "wall_s": 1.0}
+
+
+def reproduction(tmp_path: Path, arms: dict[str, list[float]], late_cv: dict[str, list[float]] | None = None) -> Path:
+    """``{arm: [success rate per seed]}`` as a reproduction folder with its units.json."""
+    records = [fake_run(tmp_path, arm, seed, rate, (late_cv or {}).get(arm, [0.1] * len(rates))[seed])
+               for arm, rates in arms.items() for seed, rate in enumerate(rates)]
+    (tmp_path / "units.json").write_text(json.dumps({"scale": "test", "command": "constructed", "units": records}))
+    return tmp_path
+
+
+def claims(out: Path) -> dict[str, dict]:
+    return {c["id"]: c for c in report.build(out)["claims"]}
+
+
+def test_clear_effect_is_supported(tmp_path):
+    c = claims(reproduction(tmp_path, {"pf": [0.90, 0.92, 0.91, 0.93], "none": [0.30, 0.35, 0.33, 0.31]}))
+    s = c["qtable.success"]
+    assert s["verdict"] == "supported" and s["method"] == "paired t over seeds"
+    assert s["difference"]["diff"] == pytest.approx(0.915 - 0.3225)
+    assert s["difference"]["lo"] > 0
+
+
+def test_clear_reverse_effect_is_contradicted(tmp_path):
+    c = claims(reproduction(tmp_path, {"pf": [0.30, 0.35, 0.33, 0.31], "none": [0.90, 0.92, 0.91, 0.93]}))
+    assert c["qtable.success"]["verdict"] == "contradicted" and c["qtable.success"]["difference"]["hi"] < 0
+
+
+def test_pure_noise_is_inconclusive(tmp_path):
+    """Both arms hold the same seed-to-seed spread around the same mean (the per-seed rates permuted)."""
+    rates = [0.45, 0.55, 0.50, 0.60, 0.40]
+    c = claims(reproduction(tmp_path, {"pf": rates, "none": [0.55, 0.45, 0.60, 0.40, 0.50]}))
+    s = c["qtable.success"]
+    assert s["verdict"] == "inconclusive" and s["difference"]["lo"] < 0 < s["difference"]["hi"]
+    assert s["seeds_to_decide"] is None or s["seeds_to_decide"] > 5
+
+
+def test_lower_is_better_claims_flip(tmp_path):
+    """The late-CV claim: the filtered arm's lower CV is what supports it."""
+    arms = {"pf": [0.9, 0.9, 0.9], "none": [0.3, 0.3, 0.3]}
+    c = claims(reproduction(tmp_path / "a", arms, {"pf": [0.01, 0.012, 0.011], "none": [0.2, 0.22, 0.19]}))
+    assert c["qtable.late_cv"]["verdict"] == "supported" and c["qtable.late_cv"]["difference"]["diff"] < 0
+    c = claims(reproduction(tmp_path / "b", arms, {"pf": [0.2, 0.22, 0.19], "none": [0.01, 0.012, 0.011]}))
+    assert c["qtable.late_cv"]["verdict"] == "contradicted"
+
+
+@pytest.mark.parametrize("pf, none, expected", [(0.9, 0.3, "supported"), (0.3, 0.9, "contradicted"),
+                                                (0.5, 0.5, "inconclusive")])
+def test_one_seed_decides_over_evaluation_episodes(tmp_path, pf, none, expected):
+    c = claims(reproduction(tmp_path, {"pf": [pf], "none": [none]}))["qtable.success"]
+    assert c["method"].startswith("Newcombe") and c["verdict"] == expected
+    assert c["difference"]["n_a"] == c["difference"]["n_b"] == 1000
+
+
+def test_combined_claim_is_keyed_on_ids_not_text():
+    parts = [{"id": "qtable.success", "claim": "anything at all", "verdict": "supported"},
+             {"id": "neat.best@10 deg / 25 px", "claim": "x", "verdict": "supported"},
+             {"id": "neat.best@20 deg / 50 px", "claim": "Q-learning: filtering raises", "verdict": "contradicted"}]
+    combined = report.both_tasks(parts)
+    assert combined["verdict"] == "contradicted" and combined["from"] == ["qtable.success", "neat.best@20 deg / 50 px"]
+    assert report.both_tasks(parts[:1]) is None
+    parts[2]["verdict"] = "supported"
+    assert report.both_tasks(parts)["verdict"] == "supported"
+
+
+def test_rendered_tables_hold_the_data(tmp_path):
+    out = reproduction(tmp_path, {"none": [0.30, 0.35], "pf": [0.90, 0.92]})
+    data = report.build(out)
+    text = report.render(data)
+    table2 = text.split("### Table 2")[1].split("##")[0]
+    mean_ci = stats.mean_ci([0.90, 0.92])
+    assert f"| particle filter | 91.0% [{100 * mean_ci['lo']:.1f}%, 100.0%] | 0.2% [0.2%, 0.2%] |" in table2
+    assert "| paper: with PF | 67.0% | - |" in table2
+    row = next(ln for ln in text.splitlines() if ln.startswith("| Q-learning: filtering raises the success rate"))
+    assert "**" + data["claims"][0]["verdict"] + "**" in row and "paired t over seeds" in row
+    json.dumps(data, allow_nan=False)  # report.json holds no NaN
+
+
+def test_interval_cells_are_clipped_to_what_the_value_can_be():
+    rate = report.ci([0.0, 1.0], pct=True)
+    assert (rate["lo"], rate["hi"]) == (0.0, 1.0)
+    assert report.ci([0.1, 5.0], low=0.0)["lo"] == 0.0
+    assert report.ci([-5.0, 5.0])["lo"] < -5.0  # a mean reward is not clipped
+    assert report.cell(report.ci([0.5], pct=True)) == "50.0% (n=1)"
+
+
+def test_broken_metrics_file_is_one_line_naming_it(tmp_path):
+    out = reproduction(tmp_path, {"none": [0.3, 0.35], "pf": [0.9, 0.92]})
+    broken = out / "qtable" / "pf-s1" / "metrics.json"
+    broken.write_text('{"eval": {"succ')
+    data = report.build(out)
+    problems = data["stages"][0]["problems"]
+    assert len(problems) == 1 and str(broken) in problems[0] and "\n" not in problems[0]
+    assert data["stages"][0]["finished"] == 3
+    assert str(broken) in report.render(data)
+
+
+# ---- phase statistics by hand ----------------------------------------------------------------
+def test_phase_stats_by_hand():
+    s = stats.phase_stats([1.0, 2.0, 3.0, 4.0], zero_tol=2.0)
+    assert (s["n"], s["mean"], s["variance"]) == pytest.approx((4, 2.5, 1.25))  # variance with ddof=0
+    assert s["cv"] == pytest.approx(math.sqrt(1.25) / 2.5) and s["cv_meaningful"]
+    noise = stats.phase_stats([-1.0, 1.0, -1.0, 1.2], zero_tol=2.0)  # mean 0.05, standard error ~0.52
+    assert not noise["cv_meaningful"] and noise["cv"] == pytest.approx(math.sqrt(np.var([-1, 1, -1, 1.2])) / 0.05)
+
+
+def test_phase_metrics_by_hand():
+    """12 episodes with returns 0..11, window 3: early = episodes 0-3, late = 8-11; the sliding values are
+    1..10 and end at episodes 2..11, so early holds the two ending at 2 and 3, late the four ending at 8-11."""
+    cfg = {**qtable.training_defaults(), "window": 3, "cv_zero_tol": 2.0}
+    returns = torch.arange(12, dtype=torch.float64)
+    successes = torch.tensor([0, 0, 0, 1, 0, 0, 0, 0, 1, 1, 0, 1], dtype=torch.bool)
+    ph = qtable.phase_metrics(cfg, returns, successes)
+    early, late = ph["early"], ph["late"]
+    assert early["episodes"] == [0, 4] and late["episodes"] == [8, 12]
+    assert (early["raw"]["mean"], early["raw"]["variance"]) == pytest.approx((1.5, 1.25))
+    assert early["raw"]["cv"] == pytest.approx(math.sqrt(1.25) / 1.5)
+    assert (late["raw"]["mean"], late["raw"]["variance"]) == pytest.approx((9.5, 1.25))
+    sl = early["sliding_mean"]
+    assert (sl["n"], sl["mean"], sl["variance"]) == pytest.approx((2, 1.5, 0.25))
+    assert early["sliding_mean"]["cv"] == pytest.approx(0.5 / 1.5)
+    sl = late["sliding_mean"]
+    assert (sl["n"], sl["mean"], sl["variance"]) == pytest.approx((4, 8.5, 1.25))
+    assert late["sliding_mean"]["cv"] == pytest.approx(math.sqrt(1.25) / 8.5)
+    assert (early["train_success_rate"], late["train_success_rate"]) == (0.25, 0.75)
+
+
+def test_sliding_mean_and_wilson_by_hand():
+    np.testing.assert_allclose(stats.sliding_mean([1.0, 2.0, 3.0, 4.0, 5.0], 2), [1.5, 2.5, 3.5, 4.5])
+    assert stats.sliding_mean([1.0, 2.0], 3).size == 0
+    # Wilson: k = 30, n = 100, z = 1.959964: centre (0.3 + z^2/200) / (1 + z^2/100), half-width by the formula
+    z, p, n = 1.959964, 0.3, 100
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    lo, hi = stats.wilson_interval(30, 100)
+    assert lo == pytest.approx(centre - half, abs=1e-6) and hi == pytest.approx(centre + half, abs=1e-6)

@@ -1,0 +1,518 @@
+"""The reproduction's report: every table computed first as data, then rendered as markdown.
+
+:func:`build` reads what a reproduction saved (``OUT/units.json``: each unit's stage, run directory and
+place in its grid, and each run's ``config.json`` and ``metrics.json``) and returns the report as data:
+sections of tables (cells are numbers with their intervals), figures, and the paper's claims, each with
+the difference between the arms, its interval and the verdict of :func:`trainers.stats.verdict`.
+:func:`render` turns that into markdown; :func:`write` draws the figures and writes ``REPORT.md`` and
+``report.json``. Redraw a report from saved runs with ``python -m trainers.report OUT``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import importlib.metadata
+import math
+import os
+import platform
+import sys
+from pathlib import Path
+
+import configs
+from trainers import cli, plots, stats
+from trainers.plots import LABELS
+from trainers.rundir import RunDir, RunError, atomic_write_text, json_ready, read_json, write_json
+
+PROG = "python -m trainers.report"
+ARMS = ("none", "kf", "pf")
+STAGES = ("qtable", "sweep", "neat", "dqn")
+
+
+# ---- cells and claims (data) -----------------------------------------------------------------
+def ci(values, pct: bool = False, note: str = "", low: float | None = None) -> dict:
+    """A table cell: the mean over runs with its 95 % t interval, clipped to what the value can be (a rate lies
+    in [0, 1]; ``low``: a variance or a CV is >= 0)."""
+    c = {**stats.mean_ci([v for v in values if v is not None]), "pct": pct, "note": note}
+    low = 0.0 if pct else low
+    if low is not None and math.isfinite(c["lo"]):
+        c["lo"] = max(c["lo"], low)
+    if pct and math.isfinite(c["hi"]):
+        c["hi"] = min(c["hi"], 1.0)
+    return c
+
+
+def success_cell(runs: list[dict]) -> dict:
+    """Greedy success over seeds; with one seed, the Wilson interval over its evaluation episodes."""
+    if len(runs) == 1:
+        e = runs[0]["metrics"]["eval"]
+        return {"n": 1, "mean": e["success_rate"], "lo": e["ci95"][0], "hi": e["ci95"][1], "pct": True,
+                "note": "1 seed, Wilson"}
+    return ci([r["metrics"]["eval"]["success_rate"] for r in runs], pct=True)
+
+
+def claim(cid: str, text: str, measure: str, a: tuple[str, list[dict]], b: tuple[str, list[dict]], value,
+          higher_is_better: bool = True, pct: bool = False, counts=None, low: float | None = None) -> dict:
+    """A claim "arm a beats arm b on ``value(run)``" with the difference a - b and its verdict.
+
+    Over seeds (paired when both arms ran the same seeds, which share their env seeds); with fewer than two
+    seeds in an arm and ``counts(run) -> (successes, episodes)``, over the pooled evaluation episodes."""
+    (la, ra), (lb, rb) = a, b
+    va, vb = [value(r) for r in ra], [value(r) for r in rb]
+    seeds_a, seeds_b = [r["config"]["seed"] for r in ra], [r["config"]["seed"] for r in rb]
+    if min(len(ra), len(rb)) < 2 and counts is not None:
+        (ka, na), (kb, nb) = [tuple(map(sum, zip(*[counts(r) for r in runs]))) for runs in (ra, rb)]
+        diff, method = stats.proportion_difference(ka, na, kb, nb), "Newcombe interval over evaluation episodes"
+    else:
+        paired = sorted(seeds_a) == sorted(seeds_b) and len(ra) >= 2
+        if paired:
+            order = sorted(range(len(ra)), key=lambda i: seeds_a[i]), sorted(range(len(rb)), key=lambda i: seeds_b[i])
+            va, vb = [va[i] for i in order[0]], [vb[i] for i in order[1]]
+        diff = stats.difference(va, vb, paired=paired)
+        method = ("paired t over seeds" if paired else "Welch t over seeds" if min(len(ra), len(rb)) >= 2
+                  else "one run in an arm: no interval")
+    return {"id": cid, "claim": text, "measure": measure, "higher_is_better": higher_is_better, "pct": pct,
+            "a": {"arm": la, **ci(va, pct, low=low)}, "b": {"arm": lb, **ci(vb, pct, low=low)}, "difference": diff,
+            "method": method, **stats.verdict(diff, higher_is_better)}
+
+
+def not_tested(cid: str, text: str, why: str) -> dict:
+    return {"id": cid, "claim": text, "verdict": "not tested", "why": why}
+
+
+# ---- loading what the units saved -----------------------------------------------------------
+def load_units(out: Path) -> list[dict]:
+    """``OUT/units.json`` with each unit's ``config`` and ``metrics`` (``problem``: one line, if unreadable)."""
+    records = read_json(out / "units.json")["units"]
+    for r in records:
+        run = RunDir(out / r["out"])
+        try:
+            r["config"], r["metrics"] = run.read_json("config.json"), run.read_json("metrics.json")
+        except RunError as exc:
+            r["config"] = r["metrics"] = None
+            r["problem"] = str(exc) if r.get("status") != "failed" else r.get("error") or str(exc)
+    return records
+
+
+def by_arm(records: list[dict], stage: str, **meta) -> dict[str, list[dict]]:
+    """Finished runs of ``stage`` matching ``meta``, by filter (in the order none, kf, pf)."""
+    found = [r for r in records if r["meta"].get("stage") == stage and r["metrics"] is not None
+             and all(r["meta"].get(k) == v for k, v in meta.items())]
+    arms = sorted({r["meta"]["filter"] for r in found}, key=lambda a: ARMS.index(a) if a in ARMS else len(ARMS))
+    return {a: [r for r in found if r["meta"]["filter"] == a] for a in arms}
+
+
+def label(arm: str) -> str:
+    return LABELS.get(arm, arm)
+
+
+# ---- sections ------------------------------------------------------------------------------
+def qtable_section(records: list[dict], claims: list[dict], headline: dict) -> dict:
+    arms = by_arm(records, "qtable")
+    section = {"id": "qtable", "title": "1. Q-learning on the grid (paper Tables 1-2, Figs. 1-6)", "blocks": []}
+    if not arms:
+        section["blocks"].append({"text": "*Stage not run (or no run finished).*"})
+        return section
+    paper = configs.load("qtable")["paper"]
+    cfg = next(iter(arms.values()))[0]["config"]
+    env = cfg["env"]
+    noise = (f"radar (range {env['range_sigma']}, bearing {env['bearing_sigma']} rad)" if env["obs_model"] == "radar"
+             else f"Cartesian sigma {env['obs_sigma']}")
+    section["blocks"].append({"text": f"{cfg['episodes']} episodes per run, {noise}, {cfg['num_particles']} particles, "
+                              f"{cfg['num_envs']} envs at once, greedy success over {cfg['eval_episodes']} fresh noisy "
+                              "episodes per run ('1 seed, Wilson': the Wilson interval over one run's evaluation "
+                              "episodes). Seeds: " + ", ".join(
+                                  f"{label(a)} {sorted(r['config']['seed'] for r in rs)}" for a, rs in arms.items())
+                              + ". Early = the first third of the episodes (paper: 0-10k of 30k), late = the last "
+                              "third. CV = std / |mean|; 'sliding' is the CV of the sliding mean of "
+                              f"{cfg['window']} episodes. Cells: mean [95% t interval] over seeds."})
+
+    def phase(runs, ph, kind, key):
+        return [r["metrics"]["phases"][ph][kind][key] for r in runs]
+
+    def cv_cell(runs, ph, kind):
+        ok = all(phase(runs, ph, kind, "cv_meaningful"))
+        return ci(phase(runs, ph, kind, "cv"), note="" if ok else "mean ~ 0 in some run: CV not meaningful", low=0.0)
+
+    rows = []
+    for arm, runs in arms.items():
+        cells = []
+        for ph in ("early", "late"):
+            cells += [ci(phase(runs, ph, "raw", "mean")), ci(phase(runs, ph, "raw", "variance"), low=0.0),
+                      cv_cell(runs, ph, "raw"), cv_cell(runs, ph, "sliding_mean")]
+        rows.append([label(arm), len(runs), *cells])
+    for name, p in (("paper: with PF", paper["filtered"]), ("paper: without", paper["unfiltered"])):
+        rows.append([name, "-", p["early"]["mean"], p["early"]["variance"], p["early"]["cv"], "-",
+                     p["late"]["mean"], p["late"]["variance"], p["late"]["cv"], "-"])
+    section["blocks"].append({"title": "Table 1: mean reward, variance and CV, early vs late phase",
+                              "columns": ["arm", "seeds", "early mean", "early variance", "early CV",
+                                          "early CV (sliding)", "late mean", "late variance", "late CV",
+                                          "late CV (sliding)"], "rows": rows})
+    section["blocks"].append({"text": "The paper's text says the unfiltered agent has the higher CV in both phases; "
+                              f"its own Table 1 shows {paper['unfiltered']['early']['cv']} (none) against "
+                              f"{paper['filtered']['early']['cv']} (filtered) early. Its absolute means (~1e8) come "
+                              "from reward shaping it does not state: compare CVs, success rates and shapes."})
+    rows = [[label(a), success_cell(rs), ci([r["metrics"]["random_policy"]["success_rate"] for r in rs], pct=True)]
+            for a, rs in arms.items()]
+    rows += [["paper: with PF", {"value": paper["filtered"]["success_rate"], "pct": True}, "-"],
+             ["paper: without", {"value": paper["unfiltered"]["success_rate"], "pct": True}, "-"]]
+    section["blocks"].append({"title": "Table 2: success rate after training",
+                              "columns": ["arm", "greedy success [95% interval]", "random policy"], "rows": rows})
+    section["blocks"] += [
+        {"figure": "figures/qtable_learning_curves.png", "caption": "Average reward (sliding mean), with and "
+         "without filtering (Figs. 1-2): mean over seeds, min..max band"},
+        {"figure": "figures/qtable_late_phase.png", "caption": "Late phase: band between the lowest and highest "
+         "sliding mean per block, and the smoothed curve (Figs. 3-4)"},
+        {"figure": "figures/qtable_paths.png", "caption": "The trained greedy policy's first evaluation path per "
+         "arm (Figs. 5-6)"}]
+    headline["qtable"] = {a: {"success": success_cell(rs), "early_cv": cv_cell(rs, "early", "raw"),
+                              "late_cv": cv_cell(rs, "late", "raw"),
+                              "late_cv_sliding": cv_cell(rs, "late", "sliding_mean")} for a, rs in arms.items()}
+    if "pf" in arms and "none" in arms:
+        pf, none = ("pf", arms["pf"]), ("none", arms["none"])
+
+        def ph(p, kind, key):
+            return lambda r: r["metrics"]["phases"][p][kind][key]
+
+        claims += [
+            claim("qtable.success", "Q-learning: filtering raises the success rate after training (Table 2: 66.98% "
+                  "vs 32.85%)", "greedy success rate", pf, none, lambda r: r["metrics"]["eval"]["success_rate"],
+                  pct=True, counts=lambda r: (r["metrics"]["eval"]["successes"], r["metrics"]["eval"]["episodes"])),
+            claim("qtable.late_cv", "Q-learning: filtering lowers the reward's instability late in training "
+                  "(Table 1: late CV 0.016 vs 0.20)", "late CV of the sliding mean", pf, none,
+                  ph("late", "sliding_mean", "cv"), higher_is_better=False, low=0.0),
+            claim("qtable.late_mean", "Q-learning: filtering yields higher average returns", "late mean reward",
+                  pf, none, ph("late", "raw", "mean")),
+            claim("qtable.convergence", "Q-learning: filtering accelerates convergence", "training success rate in "
+                  "the early phase", pf, none, lambda r: r["metrics"]["phases"]["early"]["train_success_rate"],
+                  pct=True),
+            claim("qtable.early_cv", "Q-learning: the unfiltered CV is the higher one early too (the paper's text; "
+                  "its table says 0.60 vs 0.69, the other way)", "early CV of the raw rewards", none, pf,
+                  ph("early", "raw", "cv"), low=0.0)]
+    return section
+
+
+def sweep_section(records: list[dict], claims: list[dict]) -> dict:
+    section = {"id": "sweep", "title": "2. Q-learning success against noise (beyond the paper)", "blocks": []}
+    levels = list(dict.fromkeys(r["meta"]["level"] for r in records if r["meta"].get("stage") == "sweep"))
+    grid = {lv: by_arm(records, "sweep", level=lv) for lv in levels}
+    grid = {lv: a for lv, a in grid.items() if a}
+    if not grid:
+        section["blocks"].append({"text": "*Stage not run (or no run finished).*"})
+        return section
+    cfg = next(iter(next(iter(grid.values())).values()))[0]["config"]
+    arms = [a for a in ARMS if any(a in g for g in grid.values())]
+    section["blocks"].append({"text": f"Greedy success against observation noise, {cfg['episodes']} episodes per "
+                              f"run, {cfg['num_particles']} particles, {cfg['eval_episodes']} evaluation episodes per "
+                              "run; mean [95% t interval] over seeds ('1 seed, Wilson': the Wilson interval over one "
+                              "run's evaluation episodes). At the paper's 0.07 the noise is small next to "
+                              "the 0.24 table cell and the 0.8 target squares: the sweep and the radar model are "
+                              "where filtering can show."})
+    section["blocks"].append({"title": "Greedy success rate by noise level", "columns": ["noise", *map(label, arms)],
+                              "rows": [[lv, *(success_cell(g[a]) if a in g else "-" for a in arms)]
+                                       for lv, g in grid.items()]})
+    section["blocks"].append({"figure": "figures/sweep.png", "caption": "Greedy success against noise"})
+    cartesian = [lv for lv in grid if lv != "radar"]
+    filt = next((f for f in ("pf", "kf") if cartesian and f in grid[cartesian[-1]]), None)
+    if filt and "none" in grid[cartesian[-1]]:
+        g = grid[cartesian[-1]]
+        claims.append(claim("sweep.highest_noise", f"Noise sweep: at the highest noise ({cartesian[-1]}) the "
+                            f"{label(filt)} raises the success rate", "greedy success rate", (filt, g[filt]),
+                            ("none", g["none"]), lambda r: r["metrics"]["eval"]["success_rate"], pct=True,
+                            counts=lambda r: (r["metrics"]["eval"]["successes"], r["metrics"]["eval"]["episodes"])))
+    return section
+
+
+def neat_section(records: list[dict], claims: list[dict], headline: dict) -> dict:
+    section = {"id": "neat", "title": "3. NEAT on the car track (paper Figs. 7-10)", "blocks": []}
+    found = [r for r in records if r["meta"].get("stage") == "neat" and r["metrics"] is not None]
+    levels = sorted({(r["meta"]["angle_noise"], r["meta"]["distance_noise"]) for r in found})
+    if not levels:
+        section["blocks"].append({"text": "*Stage not run (or no run finished).*"})
+        return section
+    c, m0 = found[0]["config"], found[0]["metrics"]
+    higher = f"{m0['retest']['higher']['angle_noise']:g} deg / {m0['retest']['higher']['distance_noise']:g} px"
+    section["blocks"].append({"text": f"{c['generations']} generations, population {c['pop_size'] or 'of neat.ini'}, "
+                              f"{c['episodes_per_genome']} episode(s) per genome, at most {c['max_steps']} steps, "
+                              f"filter model '{c['pf_model']}', track '{c['track']}'. Winners re-tested over "
+                              f"{c['retest_episodes']} episodes at the training noise and at {higher}. Cells: mean "
+                              "[95% t interval] over seeds."})
+
+    def values(key):
+        return {"best": lambda r: r["metrics"]["best"], "mean": lambda r: r["metrics"]["mean"],
+                "over_generations": lambda r: sum(r["metrics"]["mean_per_generation"]) /
+                len(r["metrics"]["mean_per_generation"]),
+                "retest_trained": lambda r: r["metrics"]["retest"]["trained"]["mean"],
+                "retest_higher": lambda r: r["metrics"]["retest"]["higher"]["mean"]}[key]
+
+    keys = ("best", "mean", "over_generations", "retest_trained", "retest_higher")
+    rows, at = [], {}
+    for a, d in levels:
+        name = f"{a:g}/{d:g}"
+        at[(a, d)] = by_arm(records, "neat", angle_noise=a, distance_noise=d)
+        for arm, runs in at[(a, d)].items():
+            rows.append([name, label(arm), len(runs), *(ci([values(k)(r) for r in runs]) for k in keys)])
+        section["blocks"].append({"figure": f"figures/neat_fitness-a{a:g}-d{d:g}.png",
+                                  "caption": f"Mean and best fitness per generation at {a:g} deg / {d:g} px"})
+    section["blocks"].insert(1, {"title": "NEAT fitness and the winners' re-test",
+                                 "columns": ["noise (deg / px)", "filter", "seeds", "best at last generation",
+                                             "mean at last generation", "mean over generations",
+                                             "re-test, trained noise", f"re-test, {higher}"], "rows": rows})
+    section["blocks"].append({"figure": "figures/neat_retest.png", "caption": "The winners re-tested"})
+    top = levels[-1]
+    headline["neat"] = {"level": f"{top[0]:g} deg / {top[1]:g} px", "higher": higher,
+                        "arms": {arm: {k: ci([values(k)(r) for r in runs]) for k in keys}
+                                 for arm, runs in at[top].items()}}
+    for lv in [lv for lv in levels if lv != (0, 0)] or levels:
+        g, tag = at[lv], f"{lv[0]:g} deg / {lv[1]:g} px"
+        if "pf" in g and "none" in g:
+            pf, none = ("pf", g["pf"]), ("none", g["none"])
+            claims += [claim(f"neat.mean_fitness@{tag}", f"NEAT at {tag}: higher average fitness per generation with "
+                             "filtering", "population mean fitness over generations", pf, none,
+                             values("over_generations")),
+                       claim(f"neat.best@{tag}", f"NEAT at {tag}: higher best fitness with filtering",
+                             "best fitness at the last generation", pf, none, values("best")),
+                       claim(f"neat.robust@{tag}", f"NEAT trained at {tag}: filtered winners are more robust at "
+                             f"higher noise ({higher})", "winner's mean return at the higher noise", pf, none,
+                             values("retest_higher"))]
+    claims.append(not_tested("neat.paths", "NEAT: smoother navigation paths with filtering",
+                             "qualitative in the paper; no path-smoothness measure is computed"))
+    return section
+
+
+def dqn_section(records: list[dict], claims: list[dict]) -> dict:
+    section = {"id": "dqn", "title": "4. DQN with the filter as a TorchRL transform (beyond the paper)", "blocks": []}
+    arms = by_arm(records, "dqn")
+    planned = {r["meta"]["filter"] for r in records if r["meta"].get("stage") == "dqn"}
+    if not arms:
+        section["blocks"].append({"text": "*Stage not run (or no run finished).*"})
+        return section
+    c = next(iter(arms.values()))[0]["config"]
+    section["blocks"].append({"text": f"TorchRL's collector, replay buffer and DQNLoss on the {c['env']['task']} task, "
+                              f"{c['collector']['total_frames']} frames per run, {c['env']['num_envs']} envs; greedy "
+                              f"policy over {c['logging']['eval_episodes']} noisy episodes; mean [95% t interval] over "
+                              "seeds."})
+    section["blocks"].append({"title": "DQN greedy policy", "columns": ["filter", "seeds", "greedy success",
+                                                                        "greedy return", "RMSE of what the agent sees"],
+                              "rows": [[label(a), len(rs), ci([r["metrics"]["success_rate"] for r in rs], pct=True),
+                                        ci([r["metrics"]["mean_return"] for r in rs]),
+                                        ci([r["metrics"]["obs_rmse"] for r in rs], low=0.0)]
+                                       for a, rs in arms.items()]})
+    section["blocks"].append({"figure": "figures/dqn_compare.png", "caption": "DQN: greedy success during training "
+                              "and at the end"})
+    finished = {a: len(rs) for a, rs in arms.items()}
+    claims.append({"id": "dqn.plugs_in", "claim": "Extension: the filter transform plugs into a stock TorchRL DQN "
+                   "pipeline", "verdict": "supported" if planned and planned <= set(arms) else "inconclusive",
+                   "why": "runs finished per filter: " + ", ".join(f"{a} {n}" for a, n in finished.items())})
+    if "pf" in arms and "none" in arms:
+        claims.append(claim("dqn.success", "Extension: DQN with the particle filter succeeds more often than without",
+                            "greedy success rate", ("pf", arms["pf"]), ("none", arms["none"]),
+                            lambda r: r["metrics"]["success_rate"], pct=True,
+                            counts=lambda r: (r["metrics"]["successes"], r["metrics"]["episodes"])))
+    return section
+
+
+def both_tasks(claims: list[dict]) -> dict | None:
+    """The conclusion's last claim, from the Q-learning success claim and NEAT's best fitness at the top noise."""
+    by_id = {c["id"]: c for c in claims}
+    neat_best = [c for c in claims if c["id"].startswith("neat.best@")]
+    if "qtable.success" not in by_id or not neat_best:
+        return None
+    parts = [by_id["qtable.success"], neat_best[-1]]
+    verdicts = [p["verdict"] for p in parts]
+    return {"id": "both_tasks", "claim": "Both tasks: a gap between filtered and unfiltered runs (state estimation "
+            "is a critical component, not preprocessing)", "from": [p["id"] for p in parts],
+            "verdict": ("supported" if all(v == "supported" for v in verdicts) else
+                        "contradicted" if "contradicted" in verdicts else "inconclusive"),
+            "why": "; ".join(f"{p['id']}: {p['verdict']}" for p in parts)}
+
+
+def machine() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    versions = {"python": platform.python_version()}
+    for pkg in ("torch", "torchrl", "tensordict", "neat-python", "numpy", "scipy", "matplotlib"):
+        try:
+            versions[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            versions[pkg] = "not installed"
+    return {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "versions": versions}
+
+
+def build(out: Path | str) -> dict:
+    """The report of the reproduction in ``out``, as data (see the module docstring)."""
+    out = Path(out)
+    plan = read_json(out / "units.json")
+    records = load_units(out)
+    claims: list[dict] = []
+    headline: dict = {}
+    sections = [qtable_section(records, claims, headline), sweep_section(records, claims),
+                neat_section(records, claims, headline), dqn_section(records, claims)]
+    if (combined := both_tasks(claims)) is not None:
+        claims.append(combined)
+    stages = []
+    for stage in STAGES:
+        rs = [r for r in records if r["meta"].get("stage") == stage]
+        if rs:
+            stages.append({"stage": stage, "units": len(rs), "finished": sum(r["metrics"] is not None for r in rs),
+                           **{s: sum(r.get("status") == s for r in rs) for s in ("done", "reused", "failed")},
+                           "wall_s": sum(r.get("wall_s") or 0.0 for r in rs),
+                           "problems": [f"{r['name']}: {r['problem']}" for r in rs if r.get("problem")]})
+    return json_ready({"scale": plan["scale"], "command": plan["command"], "written": dt.datetime.now().astimezone()
+                   .isoformat(timespec="seconds"), "headline": headline, "sections": sections, "claims": claims,
+                   "stages": stages, "machine": machine()})
+
+
+# ---- figures ------------------------------------------------------------------------------
+def draw_figures(out: Path | str) -> None:
+    """Every figure the report links, drawn from the units' run directories into ``OUT/figures``."""
+    out = Path(out)
+    records = [r for r in load_units(out) if r["metrics"] is not None]
+    fig = out / "figures"
+    fig.mkdir(exist_ok=True)
+
+    def dirs(stage, **meta):
+        return {a: [out / r["out"] for r in rs] for a, rs in by_arm(records, stage, **meta).items()}
+
+    if q := dirs("qtable"):
+        plots.qtable_learning_curves(q, fig / "qtable_learning_curves.png")
+        plots.qtable_late_phase(q, fig / "qtable_late_phase.png")
+        plots.qtable_paths({a: rs[0] for a, rs in q.items()}, fig / "qtable_paths.png")
+    levels = list(dict.fromkeys(r["meta"]["level"] for r in records if r["meta"]["stage"] == "sweep"))
+    if levels:
+        plots.qtable_sweep({lv: dirs("sweep", level=lv) for lv in levels}, fig / "sweep.png")
+    neat = sorted({(r["meta"]["angle_noise"], r["meta"]["distance_noise"]) for r in records
+                   if r["meta"]["stage"] == "neat"})
+    for a, d in neat:
+        plots.neat_fitness(dirs("neat", angle_noise=a, distance_noise=d), fig / f"neat_fitness-a{a:g}-d{d:g}.png",
+                           title=f"NEAT with and without the filter, noise {a:g} deg / {d:g} px")
+    if neat:
+        plots.neat_retest({f"{a:g}/{d:g}": dirs("neat", angle_noise=a, distance_noise=d) for a, d in neat},
+                          fig / "neat_retest.png")
+    if dqn := dirs("dqn"):
+        plots.dqn_compare_figure(dqn, fig / "dqn_compare.png")
+
+
+# ---- markdown -----------------------------------------------------------------------------
+def number(v, pct: bool = False) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    if pct:
+        return f"{100 * v:.1f}%"
+    if isinstance(v, int) and not isinstance(v, bool):
+        return str(v)
+    if 1e3 <= abs(v) < 1e6:
+        return f"{v:,.0f}"
+    return f"{v:.3g}".replace("e+0", "e").replace("e+", "e").replace("e-0", "e-")
+
+
+def cell(c) -> str:
+    if isinstance(c, dict) and "value" in c:
+        return number(c["value"], c.get("pct", False))
+    if isinstance(c, dict):
+        if not c["n"]:
+            return "n/a"
+        text = number(c["mean"], c["pct"])
+        bounded = c["lo"] is not None and math.isfinite(c["lo"])
+        text += f" [{number(c['lo'], c['pct'])}, {number(c['hi'], c['pct'])}]" if bounded else " (n=1)"
+        return text + (f" ({c['note']})" if c["note"] else "")
+    return number(c) if isinstance(c, (int, float)) and not isinstance(c, bool) else str(c)
+
+
+def evidence(c: dict) -> str:
+    if "difference" not in c:
+        return c["why"]
+    d, pct = c["difference"], c["pct"]
+    text = (f"{c['measure']}: {label(c['a']['arm'])} {cell(c['a'])} vs {label(c['b']['arm'])} {cell(c['b'])}; "
+            f"difference {number(d['diff'], pct)} "
+            f"[{number(d['lo'], pct)}, {number(d['hi'], pct)}], p = {number(d['p'])} ({c['method']}; "
+            f"{'higher' if c['higher_is_better'] else 'lower'} is better)")
+    if c.get("seeds_to_decide"):
+        text += f"; about {c['seeds_to_decide']} seeds per arm would decide an effect this size"
+    return text
+
+
+def render(report: dict) -> str:
+    """``REPORT.md`` from :func:`build`'s data."""
+    lines = ["# Reproduction of Song & Bao: particle filtering in Q-learning and NEAT", ""]
+    if report["scale"] != "paper":
+        lines += [f"**This is a `{report['scale']}` run: a reduced scale. Its numbers are NOT the paper-scale ones; "
+                  "run `python -m trainers.reproduce` for those.**", ""]
+    lines += [f"Command: `{report['command']}`  ", f"Written {report['written']}.", ""]
+    h = report["headline"]
+    if h:
+        lines += ["## Headline", "", "| measure | ours: particle filter | ours: Kalman filter | ours: no filter |",
+                  "| --- | --- | --- | --- |"]
+        q = h.get("qtable", {})
+        for key, name in (("success", "Q-learning: greedy success (paper: 66.98% filtered, 32.85% not)"),
+                          ("early_cv", "Q-learning: reward CV, early (paper: 0.69 filtered, 0.60 not)"),
+                          ("late_cv", "Q-learning: reward CV, late, raw (paper: 0.016 filtered, 0.20 not)"),
+                          ("late_cv_sliding", "Q-learning: reward CV, late, sliding mean")):
+            if q:
+                cells = [cell(q[a][key]) if a in q else "-" for a in ("pf", "kf", "none")]
+                lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        if n := h.get("neat"):
+            for key, name in (("best", "best fitness at the last generation"),
+                              ("over_generations", "mean fitness over generations"),
+                              ("retest_higher", f"winner's return at {n['higher']}")):
+                lines.append(f"| NEAT at {n['level']}: {name} | " + " | ".join(
+                    cell(n["arms"][a][key]) if a in n["arms"] else "-" for a in ("pf", "kf", "none")) + " |")
+        lines.append("")
+    for s in report["sections"]:
+        lines += [f"## {s['title']}", ""]
+        for b in s["blocks"]:
+            if "text" in b:
+                lines += [b["text"], ""]
+            elif "figure" in b:
+                lines += [f"{b['caption']}:", "", f"![{b['caption']}]({b['figure']})", ""]
+            else:
+                lines += [f"### {b['title']}", "", "| " + " | ".join(b["columns"]) + " |",
+                          "| " + " | ".join("---" for _ in b["columns"]) + " |"]
+                lines += ["| " + " | ".join(cell(c) for c in row) + " |" for row in b["rows"]] + [""]
+    lines += ["## 5. The paper's conclusions, checked", "",
+              "Each verdict comes from the 95% interval of the difference between the arms (filtered minus "
+              "unfiltered unless said otherwise): supported when it excludes 0 in the claimed direction, contradicted "
+              "when it excludes 0 the other way, inconclusive otherwise.", "", "| claim | verdict | evidence |",
+              "| --- | --- | --- |"]
+    lines += [f"| {c['claim']} | **{c['verdict']}** | {evidence(c)} |" for c in report["claims"]]
+    m = report["machine"]
+    lines += ["", "## 6. Machine, versions, units, wall times", "",
+              f"- machine: {m['cpu']}, {m['cores']} cores, {m['platform']}",
+              "- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()), "",
+              "| stage | units | finished | ran now | reused | failed | wall time of the units run now (s) |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines += [f"| {s['stage']} | {s['units']} | {s['finished']} | {s['done']} | {s['reused']} | {s['failed']} | "
+              f"{s['wall_s']:.1f} |" for s in report["stages"]]
+    problems = [p for s in report["stages"] for p in s["problems"]]
+    if problems:
+        lines += ["", "Units without results:", ""] + [f"- {p}" for p in problems]
+    lines += ["", "Timings come from a shared machine unless said otherwise; other work running at the same time "
+              "slows them.", ""]
+    return "\n".join(lines)
+
+
+def write(out: Path | str) -> Path:
+    """Draw the figures, then write ``OUT/REPORT.md`` and ``OUT/report.json``; returns the report's path."""
+    out = Path(out)
+    report = build(out)
+    draw_figures(out)
+    write_json(out / "report.json", report)
+    atomic_write_text(out / "REPORT.md", render(report))
+    return out / "REPORT.md"
+
+
+def main(argv: list[str] | None = None) -> Path:
+    p = cli.OneLineParser(prog=PROG, description="Redraw REPORT.md, report.json and the figures of a reproduction "
+                          "from its saved runs.")
+    p.add_argument("out", help="the reproduction's output folder (holding units.json)")
+    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        return write(args.out)
+    except RunError as exc:
+        cli.fail(PROG, exc)
+
+
+if __name__ == "__main__":
+    print(main())
