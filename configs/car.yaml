@@ -4,21 +4,24 @@
 map:
   width: 2000                  # px (paper: 2000 x 2080)
   height: 2080
-  border_color: [255, 255, 255]   # PNG maps: this colour marks off-track (tutorial: white)
+  border_color: [255, 255, 255]   # PNG maps: this colour marks off-track (tutorial: white); any other is road
+  border_tolerance: 64         # a pixel is off-track when each channel is within this of border_color
+                               # (anti-aliased edges, JPEG noise); transparent pixels count as border_color
+  start: [860, 950]            # PNG maps' default car centre: the tutorial's start (830, 920) is its 60 px
+  start_heading: 0.0           #   sprite's top-left corner, so its centre is that plus 30 px; deg
+  cache_dir: ~/.cache/torchpf/tracks   # PNG maps' built tracks (.npz), keyed by the file's bytes and these
+                               # settings, so a run or a sweep builds a map once; null: no disk cache
   road_color: [64, 64, 64]        # colour to_png() paints the road
-  distance_cap: 80             # px; the distance field (sphere tracing, ridge tracing) saturates here
+  distance_cap: 80             # px; the distance field (sphere tracing) saturates here
 track:
   default: paper               # built-in track used by CarEnv(track="default")
   sample_spacing: 2.0          # px between centre-line samples
-  arc_cell: 4                  # px; progress along the centre line is looked up on cells this size
+  arc_cell: 4                  # px; progress along a centre line is looked up on cells this size
+  progress_cell: 2             # px; without a centre line (PNG maps) progress is the geodesic distance
+                               # along the road from the start line, computed and looked up on cells this size
+  progress_cut: 4              # px behind the start where the road is cut: a lap's progress wraps there
   margin: 24                   # px kept free between the road and the map edge
-  checkpoint_spacing: 250      # px of centre line between checkpoints (rounded to divide the lap evenly)
-  trace:                       # deriving a PNG map's centre line by following the distance-field ridge
-    step: 8                    # px per tracing step
-    fan_deg: 60                # candidate directions within +- this of the current heading
-    fan_count: 25
-    lookahead: 4               # steps ahead at which candidates are scored
-    min_steps: 20              # steps before the loop may close
+  checkpoint_spacing: 250      # px of progress between checkpoints (rounded to divide the lap evenly)
   # Procedural closed tracks: a polar curve r(phi) = radius * (1 + sum a_k cos(k phi + p_k)),
   # placed so the car's start lies on its centre line, heading along it, then scaled about the start
   # to fit the map. harmonics: [k, a_k, p_k (rad)]; a seed jitters every phase by N(0, phase_jitter).

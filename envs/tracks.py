@@ -1,21 +1,33 @@
-"""Race tracks for the car task: occupancy rasters, centre lines, checkpoints, fast ray casting.
+"""Race tracks for the car task: occupancy rasters, progress along the road, checkpoints, fast ray casting.
 
-Implements the map of SPEC.md "envs/car" (paper Appendix B.1: a 2000 x 2080 px map where a border
-colour marks off-track). A :class:`Track` holds
+Implements the map of the car task (paper Appendix B.1: a map where a border colour marks off-track).
+A :class:`Track` holds
 
 * ``border`` ``[H, W]`` bool: True where the pixel is off-track (border); everything outside the
   raster counts as border too;
-* ``centerline`` ``[M, 2]`` (x, y) px, a closed polyline sampled every ``sample_spacing`` px, whose
-  first point is the one nearest the start, and ``arc`` ``[M]`` its cumulative length (lap ``length``);
-* ``checkpoints`` ``[K, 2]`` spaced evenly along the centre line (``checkpoint_arc`` ``[K]``);
-* ``start`` (x, y) and ``start_heading`` (deg) on the road;
 * ``field`` ``[H + 2, W + 2]``: the Euclidean distance from each pixel centre to the nearest border
   pixel centre (capped at ``distance_cap``), computed once on the raster padded with a border ring;
-* ``arc_field`` ``[H / c, W / c]``: the arc length of the centre-line sample nearest each cell of
-  ``c = arc_cell`` px (NaN far from the centre line), so progress along the track is one lookup per car.
+* ``arc_field`` ``[H / c, W / c]``: the progress (px along the road, in ``[0, length)``) of each cell of
+  ``c = arc_cell`` px, NaN off the road, so progress is one lookup per car per step; ``length`` is a lap;
+* ``centerline`` ``[M, 2]`` (x, y) px points along the road in driving order with their progress ``arc``
+  ``[M]``, and ``checkpoints`` ``[K, 2]`` spaced evenly along the lap (progress ``checkpoint_arc`` ``[K]``);
+* ``start`` (x, y) (the car's centre) and ``start_heading`` (deg) on the road.
 
 Coordinates are image pixels: x is the column, y the row (down); heading 0 points to +x and
 positive headings turn counter-clockwise on screen (the tutorial's convention).
+
+Progress comes from one of two sources.
+
+* Given a centre line (``centerline=`` points in driving order; the built-in tracks have theirs):
+  the arc length of the centre-line sample nearest each cell.
+* Without one (PNG maps by default): the geodesic distance along the road from the start line. The
+  road is cut along the line across it ``track.progress_cut`` px behind the start (``start_line``, from
+  wall to wall), and shortest paths on cells of ``track.progress_cell`` px (Dijkstra, 16 neighbour
+  directions, never cutting a wall's corner) give each cell its distance ``a`` from the front of the cut
+  and ``b`` from its back. Progress is ``length * a / (a + b)``, ``length`` the shortest lap (the
+  smallest ``a + b``): the geodesic distance itself on the shortest lap, growing in the driving direction
+  everywhere, 0 just ahead of the start line and ``length`` just behind it, so a car's progress keeps
+  growing over laps (the env counts the laps). A road with a dead-end branch is fine.
 
 Ray casting (:meth:`Track.cast`) is sphere tracing on integer ray lengths: at length ``L`` the ray's
 pixel has border distance ``D``, so no border pixel can be met before ``L + D - sqrt(2)``; the ray
@@ -26,10 +38,17 @@ would have passed too, so both return the same integer distance (tests compare t
 Built-in tracks (``Track.builtin(name, seed=None, width=None)``, names in ``configs/car.yaml``) are
 polar curves with a few harmonics, placed so the start lies on the centre line heading along it and
 scaled about the start to fit the map; the default ``"paper"`` has tight turns. A seed jitters the
-harmonics' phases. PNG maps (``Track.from_png``) take their centre line from the caller
-(``centerline=`` points, in driving order) or, by default, derive it by following the ridge of the
-distance field from the start in the start heading until the loop closes (a ValueError asks for
-``centerline=`` when it does not).
+harmonics' phases.
+
+PNG maps (:meth:`Track.from_png`, any image file Pillow reads) are drawn the tutorial's way: off-track
+in the border colour (white), the road any other colour, so a painted start line is road. A pixel is
+border when each of its channels is within ``map.border_tolerance`` of the border colour (anti-aliased
+edges and JPEG noise); transparent pixels count as the border colour. The start is the car's centre:
+the tutorial stores its sprite's top-left corner, so its default ``(830, 920)`` with a 60 px sprite is
+the centre ``(860, 950)``, this loader's default (``map.start``). A map that is not one closed road
+raises a one-line ValueError naming the file and what was found. The built track is cached on disk
+(``map.cache_dir``) under a hash of the file's bytes and of every setting it depends on, as plain
+arrays (``.npz``, read without pickle); an unreadable entry is rebuilt.
 
 Example::
 
@@ -45,18 +64,25 @@ Example::
 from __future__ import annotations
 
 import functools
+import hashlib
+import io
+import json
 import math
-from collections.abc import Sequence
+import os
+import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
+from scipy import ndimage, sparse
+from scipy.sparse import csgraph
 from torch import Tensor
 
 import configs
 
 SQRT2 = math.sqrt(2.0)
 _STEP_MARGIN = SQRT2 + 1e-4  # the sphere-tracing bound D - sqrt(2), with a hair of float slack
+CACHE_VERSION = 1  # bump when what a cache entry holds, or how it is built, changes
 
 
 @functools.lru_cache(maxsize=1)
@@ -70,24 +96,13 @@ def _cfg() -> dict:
 # ----------------------------------------------------------------------------------------------
 def distance_to(mask: Tensor, cap: float) -> Tensor:
     """Distance (px) from each pixel centre of ``mask [H, W]`` to the nearest True pixel centre,
-    capped at ``cap`` (float32 ``[H, W]``). Exact below the cap: an exact distance per column (by
-    cumulative max/min of indices), then a windowed minimum over the ``2 cap + 1`` columns that can
-    hold the nearest one."""
-    h, w = mask.shape
-    c = int(math.ceil(cap))
-    rows = torch.arange(h, dtype=torch.float32, device=mask.device).unsqueeze(1).expand(h, w)
-    big = torch.tensor(1e9, device=mask.device)
-    prev = torch.where(mask, rows, -big).cummax(0).values
-    nxt = torch.where(mask, rows, big).flip(0).cummin(0).values.flip(0)
-    g2 = (torch.minimum(rows - prev, nxt - rows).clamp_max(c + 1) ** 2).T.contiguous()  # [W, H]
-    gp = torch.nn.functional.pad(g2, (0, 0, c, c), value=float("inf"))
-    d2, tmp = g2.clone(), torch.empty_like(g2)
-    for o in range(-c, c + 1):  # 2c + 1 whole-raster ops on contiguous row blocks, no pixel loop
-        if o:
-            torch.add(gp[c + o: c + o + w], float(o * o), out=tmp)
-            torch.minimum(d2, tmp, out=d2)
-    d2 = d2.T
-    return d2.sqrt().clamp_max(float(cap)).contiguous()
+    capped at ``cap`` (float32 ``[H, W]``, on ``mask``'s device). Exact: scipy's Euclidean distance
+    transform (linear time in the pixels)."""
+    m = mask.detach().bool().cpu().numpy()
+    if not m.any():
+        return torch.full(m.shape, float(cap), device=mask.device)
+    d = ndimage.distance_transform_edt(~m)
+    return torch.from_numpy(np.minimum(d, float(cap)).astype(np.float32)).to(mask.device)
 
 
 def border_distance_field(border: Tensor, cap: float) -> Tensor:
@@ -142,79 +157,68 @@ def _nearest_arc(samples: np.ndarray, arc: np.ndarray, radius: float, height: in
     return d2min.reshape(height, width), arc_field.reshape(height, width)
 
 
-def _color(value, name: str = "border_color") -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        arr = None
-    if arr is None or arr.shape not in {(3,), (4,)} or not np.all(np.isfinite(arr)) or (
-            arr.min() < 0 or arr.max() > 255 or np.any(arr != np.round(arr))):
-        raise ValueError(f"{name} must be an (R, G, B) triple of ints in 0..255, got {value!r}")
-    return arr[:3].astype(np.int64)
-
-
 # ----------------------------------------------------------------------------------------------
 # The track
 # ----------------------------------------------------------------------------------------------
 class Track:
-    """An occupancy raster with a centre line, checkpoints, a start pose and a distance field.
+    """An occupancy raster with progress along the road, checkpoints, a start pose and a distance field.
 
     Args:
         border: ``[H, W]`` bool (True = off-track), tensor or array.
         centerline: ``[M, 2]`` (x, y) points of the closed centre line in driving order (resampled
-            every ``sample_spacing`` px and rolled to start at the point nearest ``start``).
+            every ``sample_spacing`` px and rolled to start at the point nearest ``start``), or ``None``:
+            progress is then the geodesic distance along the road from the start line (module
+            docstring), and the map must be one closed road the start's footprint fits on.
         start: (x, y) px of the car's centre; must be a road pixel.
         start_heading: deg.
         name: a label.
-        checkpoint_spacing: px of centre line between checkpoints (default from the config).
-        arc_radius: how far from the centre line progress is defined (default: the widest road).
+        checkpoint_spacing: px of progress between checkpoints (default from the config).
+        arc_radius: with a centre line, how far from it progress is defined (default: the widest road).
+        source: the file the raster came from, named in errors.
     """
 
     sphere_iterations = 10  # sphere-tracing jumps before the dense tail (a speed knob, not a result)
     dense_chunk = 32        # integer lengths tested at once per remaining ray in the tail
 
     def __init__(self, border, centerline, start, start_heading: float = 0.0, name: str = "track",
-                 checkpoint_spacing: float | None = None, arc_radius: float | None = None):
+                 checkpoint_spacing: float | None = None, arc_radius: float | None = None,
+                 source: str | None = None):
         cfg = _cfg()
+        self.name = name
+        self.label = f"map {source!r}" if source is not None else f"track {name!r}"
         border = torch.as_tensor(np.asarray(border) if not isinstance(border, Tensor) else border)
         if border.dim() != 2 or min(border.shape) < 2:
-            raise ValueError(f"border must be a 2-D [H, W] raster, got shape {tuple(border.shape)}")
+            raise ValueError(f"{self.label}: the border must be a 2-D [H, W] raster, got shape {tuple(border.shape)}")
         self.border = border.bool().cpu().contiguous()
         self.height, self.width = self.border.shape
         if not bool((~self.border).any()):
-            raise ValueError(f"track {name!r} has no road pixels (every pixel is border)")
-        self.name = name
-        self.start = self._check_start(start, name)
-        try:
-            self.start_heading = float(start_heading)
-        except (TypeError, ValueError):
-            raise ValueError(f"start_heading must be a number of degrees, got {start_heading!r}") from None
-        if not math.isfinite(self.start_heading):
-            raise ValueError(f"start_heading must be finite, got {start_heading!r}")
+            raise ValueError(f"{self.label} has no road pixels (every pixel is border)")
+        self.start = self._check_start(start)
+        self.start_heading = _heading(start_heading)
         self.distance_cap = float(cfg["map"]["distance_cap"])
         self.field = border_distance_field(self.border, self.distance_cap)
-
-        spacing = float(cfg["track"]["sample_spacing"])
-        pts = np.asarray(centerline, dtype=float)
-        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 3 or not np.all(np.isfinite(pts)):
-            raise ValueError(f"centerline must be [M >= 3, 2] finite (x, y) points, got shape {pts.shape}")
-        pts = _resample_closed(pts, spacing)
-        first = int(np.argmin(((pts - np.asarray(self.start)) ** 2).sum(1)))
-        pts = np.roll(pts, -first, axis=0)
+        self.start_line = None
+        if centerline is None:
+            self._check_pose()
+            self.arc_cell = int(cfg["track"]["progress_cell"])
+            arc_field, self.length, pts, arc, line = _geodesic_progress(
+                self.border.numpy(), self.field.numpy(), self.start, self.start_heading, self.label)
+            self.arc_field = torch.as_tensor(arc_field)
+            self.start_line = torch.as_tensor(line, dtype=torch.float32)
+        else:
+            pts = _resample_closed(_points(centerline, "centerline"), float(cfg["track"]["sample_spacing"]))
+            pts = np.roll(pts, -int(np.argmin(((pts - np.asarray(self.start)) ** 2).sum(1))), axis=0)
+            arc, self.length = _arc(pts)
+            # progress lookup on a coarse grid of `arc_cell` px cells (one lookup per car per step)
+            cell = self.arc_cell = int(cfg["track"]["arc_cell"])
+            road_halfwidth = float(self.field[1:-1, 1:-1].max())
+            # a road width around the centre line: covers corners that a drawn centre line cuts
+            radius = (2.0 * road_halfwidth + 2.0) if arc_radius is None else float(arc_radius)
+            hc, wc = -(-self.height // cell), -(-self.width // cell)
+            sub = max(1, int(round(cell / float(cfg["track"]["sample_spacing"]))))
+            _, self.arc_field = _nearest_arc(pts[::sub] / cell, arc[::sub], radius / cell + SQRT2, hc, wc)
         self.centerline = torch.as_tensor(pts, dtype=torch.float32)
-        arc, self.length = _arc(pts)
         self.arc = torch.as_tensor(arc, dtype=torch.float32)
-
-        # progress lookup on a coarse grid of `arc_cell` px cells (one lookup per car per step)
-        cell = int(cfg["track"]["arc_cell"])
-        road_halfwidth = float(self.field[1:-1, 1:-1].max())
-        # a road width around the centre line: covers corners that a traced centre line cuts
-        radius = (2.0 * road_halfwidth + 2.0) if arc_radius is None else float(arc_radius)
-        self.arc_cell = cell
-        hc, wc = -(-self.height // cell), -(-self.width // cell)
-        sub = max(1, int(round(cell / spacing)))
-        _, self.arc_field = _nearest_arc(pts[::sub] / cell, arc[::sub], radius / cell + SQRT2,
-                                         hc, wc)
 
         step = float(cfg["track"]["checkpoint_spacing"] if checkpoint_spacing is None else checkpoint_spacing)
         if not step > 0:
@@ -222,21 +226,40 @@ class Track:
         k = max(1, int(round(self.length / step)))
         self.checkpoint_spacing = self.length / k
         self.checkpoint_arc = torch.arange(k, dtype=torch.float32) * self.checkpoint_spacing
-        idx = np.searchsorted(arc, self.checkpoint_arc.numpy(), side="right") - 1
+        idx = np.searchsorted(np.asarray(arc), self.checkpoint_arc.numpy(), side="right") - 1
         self.checkpoints = self.centerline[torch.as_tensor(idx.clip(0, len(pts) - 1))]
 
     # -- validation ------------------------------------------------------------------------------
-    def _check_start(self, start, name) -> tuple[float, float]:
-        try:
-            x, y = (float(v) for v in start)
-        except (TypeError, ValueError):
-            raise ValueError(f"start must be an (x, y) pair of px, got {start!r}") from None
+    def _check_start(self, start) -> tuple[float, float]:
+        x, y = _pair(start, "start")
         if not (0 <= x < self.width and 0 <= y < self.height):
-            raise ValueError(f"start {start!r} lies outside the {self.width} x {self.height} map {name!r}")
+            raise ValueError(f"{self.label}: start {start!r} lies outside the {self.width} x {self.height} map; "
+                             "pass start=(x, y), the car's centre, on the road")
         if bool(self.border[int(y), int(x)]):
-            raise ValueError(f"start {start!r} is off the road (a border pixel) of map {name!r}; "
-                             "pass start=(x, y) on the road")
+            raise ValueError(f"{self.label}: the start {start!r} is off the road (no road there: a border pixel); "
+                             "pass start=(x, y), the car's centre, on the road")
         return x, y
+
+    def _check_pose(self) -> None:
+        """The car's footprint at the start is on the road, and one step ahead is not a wall."""
+        car = _cfg()["car"]
+        size, step = float(car["size"]), float(car["start_speed"])
+        x0, y0 = (torch.tensor([v], dtype=torch.float64) for v in self.start)
+        h0 = math.radians(self.start_heading)
+        corners = torch.tensor([45.0, 135.0, 225.0, 315.0], dtype=torch.float64).deg2rad() + h0
+        cx, cy = x0 + size / 2 * SQRT2 * corners.cos(), y0 - size / 2 * SQRT2 * corners.sin()
+        hit = self.is_border(cx, cy)
+        pose = f"start {self.start} heading {self.start_heading:g} deg"
+        if bool(hit.any()):
+            i = int(hit.nonzero()[0])
+            raise ValueError(f"{self.label}: the car's {size:.0f} px footprint at the {pose} overlaps the border "
+                             f"(corner ({float(cx[i]):.0f}, {float(cy[i]):.0f})); move the start onto the road")
+        need = size / 2 + step
+        ahead = float(self.cast(x0, y0, torch.tensor([h0], dtype=torch.float64), max_length=need + 1))
+        if ahead < need:
+            raise ValueError(f"{self.label}: the {pose} faces a wall {ahead:.0f} px ahead, closer than one step "
+                             f"({step:.0f} px) beyond the car's front ({size / 2:.0f} px); give start_heading along "
+                             "the road")
 
     # -- queries (batched) -------------------------------------------------------------------------
     def to(self, device) -> Track:
@@ -336,47 +359,41 @@ class Track:
         return _builtin_cached(name, seed, None if width is None else float(width))
 
     @classmethod
-    def from_png(cls, path, border_color=(255, 255, 255), start=None, start_heading=None,
-                 centerline=None, name: str | None = None) -> Track:
-        """Load a tutorial-style map: pixels of ``border_color`` are off-track, all others road.
+    def from_png(cls, path, border_color=None, start=None, start_heading=None, centerline=None,
+                 name: str | None = None, tolerance: int | None = None, cache_dir=None) -> Track:
+        """Load a hand-drawn map (PNG or any image Pillow reads; see the module docstring).
 
-        ``start`` / ``start_heading`` default to the car's start in the config; ``centerline``
-        (points in driving order) defaults to the ridge of the distance field traced from the start.
-        Raises ValueError for a file that is not an image, a bad colour, no road, a start off the road.
+        ``border_color`` / ``tolerance`` default to ``map.border_color`` / ``map.border_tolerance``;
+        ``start`` (the car's centre, px) / ``start_heading`` (deg) to ``map.start`` / ``map.start_heading``,
+        the tutorial's start. ``centerline`` (points in driving order) is optional: without it progress is
+        the geodesic distance along the road from the start line. ``cache_dir`` overrides ``map.cache_dir``
+        (``False``: no disk cache). Raises a one-line ValueError naming the file for a file that is not a
+        readable image, an empty one, no road at the start, the start's footprint on the border, a start
+        facing a wall closer than one step, two separate roads, or a road that does not close into a loop.
         """
-        cfg = _cfg()
-        color = _color(border_color)
+        mcfg = _cfg()["map"]
+        color = _color(mcfg["border_color"] if border_color is None else border_color)
+        tol = _tolerance(mcfg["border_tolerance"] if tolerance is None else tolerance)
+        start = _pair(mcfg["start"] if start is None else start, "start")
+        heading = _heading(mcfg["start_heading"] if start_heading is None else start_heading)
+        line = None if centerline is None else _points(centerline, "centerline")
         path = Path(path)
+        label = f"map {str(path)!r}"
         if not path.is_file():
-            raise ValueError(f"map {str(path)!r} is not a file")
-        import matplotlib.image as mpimg
-
-        try:
-            img = mpimg.imread(path)
-        except Exception as err:  # PIL raises several types for a non-image
-            raise ValueError(f"map {str(path)!r} is not a readable image: {err}") from None
-        img = np.asarray(img)
-        if img.dtype.kind == "f":
-            img = np.round(img * 255.0)
-        img = img.astype(np.int64)
-        if img.ndim == 2:
-            img = np.repeat(img[..., None], 3, axis=2)
-        if img.ndim != 3 or img.shape[2] < 3:
-            raise ValueError(f"map {str(path)!r} must be an RGB(A) or grey image, got shape {img.shape}")
-        border = np.all(img[..., :3] == color, axis=2)
-        if border.all():
-            raise ValueError(f"map {str(path)!r} has no road pixels: every pixel has the border colour "
-                             f"{tuple(int(c) for c in color)}")
-        start = cfg["car"]["start"] if start is None else start
-        heading = cfg["car"]["start_heading"] if start_heading is None else start_heading
-        border_t = torch.as_tensor(border)
-        if centerline is None:
-            probe = object.__new__(cls)
-            probe.border, probe.height, probe.width = border_t, *border.shape
-            probe._check_start(start, str(path))
-            field = border_distance_field(border_t, float(cfg["map"]["distance_cap"]))
-            centerline = trace_centerline(field, start, float(heading))
-        return cls(border_t, centerline, start, heading, name=name or path.stem)
+            raise ValueError(f"{label} is not a file")
+        data = path.read_bytes()
+        if not data:
+            raise ValueError(f"{label} is an empty file (0 bytes), not an image")
+        key = _cache_key(data, color, tol, start, heading, line)
+        entry = _cache_entry(mcfg["cache_dir"] if cache_dir is None else cache_dir, path, key)
+        track = _cache_load(cls, entry, key) if entry is not None else None
+        if track is None:
+            border = _border_mask(data, label, color, tol)
+            track = cls(border, line, start, heading, source=str(path))
+            if entry is not None:
+                _cache_save(track, entry, key)
+        track.name, track.label = name or path.stem, label
+        return track
 
     def to_png(self, path) -> Path:
         """Save the raster as a PNG map (border colour / road colour of the config); returns the path."""
@@ -395,42 +412,323 @@ class Track:
                 f"{len(self.checkpoints)} checkpoints, start {self.start}, heading {self.start_heading})")
 
 
-def trace_centerline(field: Tensor, start: Sequence[float], heading_deg: float) -> np.ndarray:
-    """Follow the ridge of the border distance ``field`` (padded, as :func:`border_distance_field`)
-    from ``start`` in direction ``heading_deg`` until the loop closes; returns ``[M, 2]`` points.
+# ----------------------------------------------------------------------------------------------
+# Checked arguments
+# ----------------------------------------------------------------------------------------------
+def _pair(value, name: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an (x, y) pair of px, got {value!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return x, y
 
-    At each step of ``trace.step`` px the direction is the one, within +- ``trace.fan_deg`` of the
-    current heading, whose point ``lookahead`` steps ahead lies deepest inside the road.
+
+def _heading(value) -> float:
+    try:
+        h = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"start_heading must be a number of degrees, got {value!r}") from None
+    if not math.isfinite(h):
+        raise ValueError(f"start_heading must be finite, got {value!r}")
+    return h
+
+
+def _points(value, name: str) -> np.ndarray:
+    pts = np.asarray(value, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 3 or not np.all(np.isfinite(pts)):
+        raise ValueError(f"{name} must be [M >= 3, 2] finite (x, y) points, got shape {pts.shape}")
+    return pts
+
+
+def _color(value, name: str = "border_color") -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape not in {(3,), (4,)} or not np.all(np.isfinite(arr)) or (
+            arr.min() < 0 or arr.max() > 255 or np.any(arr != np.round(arr))):
+        raise ValueError(f"{name} must be an (R, G, B) triple of ints in 0..255, got {value!r}")
+    return arr[:3].astype(np.int64)
+
+
+def _tolerance(value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value <= 255:
+        raise ValueError(f"tolerance must be an int in 0..255 (per colour channel), got {value!r}")
+    return int(value)
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading a map
+# ----------------------------------------------------------------------------------------------
+def _border_mask(data: bytes, label: str, color: np.ndarray, tolerance: int) -> np.ndarray:
+    """``[H, W]`` bool: the pixels of the image file ``data`` within ``tolerance`` of ``color`` in every
+    channel, transparent pixels blended onto ``color`` first."""
+    from PIL import Image
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            alpha = im.mode in {"RGBA", "LA", "PA", "La", "RGBa"} or "transparency" in im.info
+            img = np.asarray(im.convert("RGBA" if alpha else "RGB"))
+    except Exception as err:  # Pillow raises many types for a file it cannot decode
+        raise ValueError(f"{label} is not a readable image ({type(err).__name__}: {err})") from None
+    if img.ndim != 3 or min(img.shape[:2]) < 2:
+        raise ValueError(f"{label} is an empty image ({img.shape[1] if img.ndim > 1 else 0} x {img.shape[0]} px)")
+    rgb = img[..., :3]
+    if img.shape[2] == 4 and bool((img[..., 3] < 255).any()):
+        a = img[..., 3:].astype(np.float32) / 255.0
+        rgb = np.round(rgb * a + color.astype(np.float32) * (1.0 - a)).astype(np.uint8)
+    lo, hi = np.clip(color - tolerance, 0, 255), np.clip(color + tolerance, 0, 255)
+    border = np.ones(rgb.shape[:2], dtype=bool)
+    for c in range(3):  # channel by channel on uint8: no [H, W, 3] temporaries
+        border &= (rgb[..., c] >= lo[c]) & (rgb[..., c] <= hi[c])
+    if border.all():
+        raise ValueError(f"{label} has no road: every pixel is within {tolerance} of the border colour "
+                         f"{tuple(int(c) for c in color)}")
+    return border
+
+
+# ----------------------------------------------------------------------------------------------
+# Progress without a centre line: geodesic distance along the road from the start line
+# ----------------------------------------------------------------------------------------------
+# neighbour offsets (row, col), one of each +-pair: 8-connectivity and the 8 knight moves
+_MOVES = ((0, 1), (1, 0), (1, 1), (1, -1), (1, 2), (2, 1), (1, -2), (2, -1))
+
+
+def _moves_through(di: int, dj: int) -> list[tuple[int, int]]:
+    """The cells a straight move from a cell centre to the cell ``(di, dj)`` away crosses on its way."""
+    if max(abs(di), abs(dj)) == 1:
+        return [(di, 0), (0, dj)] if di and dj else []
+    si, sj = int(np.sign(di)), int(np.sign(dj))
+    return [(si, 0), (si, sj)] if abs(di) == 2 else [(0, sj), (si, sj)]
+
+
+def geodesic_distance(passable: np.ndarray, sources: list[tuple[np.ndarray, np.ndarray]], cell: float) -> np.ndarray:
+    """Shortest-path distances ``[S, h, w]`` (``cell`` px per cell, ``inf`` where unreachable) over the
+    ``passable [h, w]`` cells from each source set ``(flat cell indices, their starting distances)``.
+
+    A move goes to one of 16 neighbours (8-connectivity and knight moves, so lengths are within 3 % of
+    Euclidean in every direction) and only through passable cells, so a path never cuts a wall's corner.
     """
-    tc = _cfg()["track"]["trace"]
-    step, lookahead = float(tc["step"]), float(tc["lookahead"])
-    fan = np.deg2rad(np.linspace(-tc["fan_deg"], tc["fan_deg"], int(tc["fan_count"])))
-    f = field.cpu().numpy()
-    h, w = f.shape
+    h, w = passable.shape
+    flat = np.flatnonzero(passable)
+    n, pw = len(flat), w + 4
+    ok_pad = np.pad(passable, 2, constant_values=False).reshape(-1)
+    index = np.full(ok_pad.shape, -1, dtype=np.int64)
+    here = (flat // w + 2) * pw + flat % w + 2  # each passable cell in the padded grid, in node order
+    index[here] = np.arange(n)
+    # the graph in CSR form, row by row in node order (no sorting): up to 16 moves out of each cell
+    moves = [(s * di, s * dj) for di, dj in _MOVES for s in (1, -1)]
+    nbr, valid = np.empty((n, len(moves)), dtype=np.int64), np.empty((n, len(moves)), dtype=bool)
+    for k, (di, dj) in enumerate(moves):
+        nbr[:, k] = index[here + di * pw + dj]
+        valid[:, k] = nbr[:, k] >= 0
+        for ci, cj in _moves_through(di, dj):
+            valid[:, k] &= ok_pad[here + ci * pw + cj]
+    length = np.broadcast_to(np.array([cell * math.hypot(di, dj) for di, dj in moves]), nbr.shape)
+    counts = [valid.sum(1)] + [np.array([len(c)]) for c, _ in sources]
+    indices = [nbr[valid]] + [index[(np.asarray(c) // w + 2) * pw + np.asarray(c) % w + 2] for c, _ in sources]
+    weights = [length[valid]] + [np.asarray(d, dtype=float) for _, d in sources]
+    m = n + len(sources)  # one virtual node per source set, with edges out to its cells only
+    indptr = np.concatenate([[0], np.cumsum(np.concatenate(counts))])
+    graph = sparse.csr_matrix((np.concatenate(weights), np.concatenate(indices), indptr), shape=(m, m))
+    dist = csgraph.dijkstra(graph, directed=True, indices=np.arange(n, m))
+    out = np.full((len(sources), h * w), np.inf)
+    out[:, flat] = dist[:, :n]
+    return out.reshape(len(sources), h, w)
 
-    def depth(px, py):
-        ix = np.clip(np.floor(px).astype(int) + 1, 0, w - 1)
-        iy = np.clip(np.floor(py).astype(int) + 1, 0, h - 1)
-        return f[iy, ix]
 
-    p = np.asarray(start, dtype=float)
-    a = math.radians(heading_deg)
-    pts = [p.copy()]
-    max_steps = int(4 * (h + w) / step) * 2
-    for i in range(max_steps):
-        cand = a + fan
-        reach = step * lookahead
-        score = depth(p[0] + reach * np.cos(cand), p[1] - reach * np.sin(cand)) - 1e-3 * np.abs(fan)
-        a = float(cand[int(np.argmax(score))])
-        p = p + step * np.array([math.cos(a), -math.sin(a)])
-        if depth(p[:1], p[1:])[0] <= 0:
-            raise ValueError(f"could not trace the centre line: the ridge walk from {tuple(start)} ran off "
-                             "the road; pass centerline=[(x, y), ...] in driving order")
-        if i >= tc["min_steps"] and np.linalg.norm(p - pts[0]) < 1.5 * step:
-            return np.asarray(pts)
-        pts.append(p.copy())
-    raise ValueError(f"could not trace the centre line from {tuple(start)}: the ridge walk did not close "
-                     f"the loop in {max_steps} steps; pass centerline=[(x, y), ...] in driving order")
+def _cells(mask: np.ndarray, cell: int, reduce) -> np.ndarray:
+    """``reduce`` (``np.all`` / ``np.any``) of ``mask [H, W]`` over cells of ``cell`` px (padded with False)."""
+    h, w = mask.shape
+    hc, wc = -(-h // cell), -(-w // cell)
+    m = np.pad(mask, ((0, hc * cell - h), (0, wc * cell - w)), constant_values=False)
+    return reduce(m.reshape(hc, cell, wc, cell), axis=(1, 3))
+
+
+def _geodesic_progress(border: np.ndarray, field: np.ndarray, start, heading: float, label: str):
+    """Progress along the road from the start line (module docstring).
+
+    ``border [H, W]``, ``field [H + 2, W + 2]`` (:func:`border_distance_field`). Returns ``(arc_field
+    [h, w] float32 on cells, NaN off the start's road, lap length, points [M, 2] along the road in driving
+    order, their progress [M], start line [2, 2])``. Raises a ValueError starting with ``label`` for two
+    separate roads, a start heading across the road, or a road that is not a closed loop.
+    """
+    cfg = _cfg()
+    cell = int(cfg["track"]["progress_cell"])
+    car = float(cfg["car"]["size"])
+    car_area = car ** 2
+    h, w = border.shape
+    sx, sy = start
+    road = ~border
+
+    # one road: any other piece of road bigger than the car is a mistake in the drawing
+    eight = np.ones((3, 3), dtype=bool)
+    labels, _ = ndimage.label(road, structure=eight)
+    areas = np.bincount(labels.ravel())
+    own = labels[int(sy), int(sx)]
+    areas[0] = 0
+    others = np.flatnonzero(areas >= car_area)
+    others = others[others != own]
+    if len(others):
+        k = others[np.argmax(areas[others])]
+        ys, xs = np.nonzero(labels == k)
+        raise ValueError(f"{label} has {len(others) + 1} separate roads: the start's ({areas[own]} px) and one of "
+                         f"{areas[k]} px around ({xs.mean():.0f}, {ys.mean():.0f}); join them, or paint the other "
+                         "in the border colour")
+    mine = labels == own
+
+    # the start line: across the road through q, a little behind the start, from wall to wall. Border
+    # islands inside the road that are smaller than the car (specks) do not stop it.
+    blabels, _ = ndimage.label(border, structure=eight)
+    extent = [max(r.stop - r.start, c.stop - c.start) for r, c in ndimage.find_objects(blabels)]
+    speck = np.concatenate([[False], np.asarray(extent) < car])
+    speck[np.unique(np.concatenate([blabels[0], blabels[-1], blabels[:, 0], blabels[:, -1]]))] = False
+    solid = border & ~speck[blabels]
+    a = math.radians(heading)
+    u = np.array([math.cos(a), -math.sin(a)])     # driving direction
+    nrm = np.array([-u[1], u[0]])                  # across the road
+    q = np.array([sx, sy]) - float(cfg["track"]["progress_cut"]) * u
+    t = np.arange(0.0, float(h + w))
+
+    def wall(direction):  # distance from q to the first solid pixel (or the map's edge) along `direction`
+        p = q + t[:, None] * direction
+        ix, iy = np.floor(p[:, 0]).astype(int), np.floor(p[:, 1]).astype(int)
+        off = (ix < 0) | (ix >= w) | (iy < 0) | (iy >= h)
+        hit = off | solid[iy.clip(0, h - 1), ix.clip(0, w - 1)]
+        return float(t[int(np.argmax(hit))])
+
+    left, right = wall(-nrm), wall(nrm)
+    ends = np.stack([q - left * nrm, q + right * nrm])
+    across_t = np.arange(-left, right + 1.0)
+    p = q + across_t[:, None] * nrm
+    depth = field[np.floor(p[:, 1]).astype(int).clip(-1, h) + 1, np.floor(p[:, 0]).astype(int).clip(-1, w) + 1]
+    if left + right > 6.0 * max(float(depth.max()), 1.0):
+        raise ValueError(f"{label}: start_heading {heading:g} deg runs across the road, not along it (the line "
+                         f"across the road through the start is {left + right:.0f} px long on a road about "
+                         f"{2 * depth.max():.0f} px wide); give start_heading along the road")
+
+    # pixels of the cut: within 1 px of the start line, 2 px into the walls at both ends
+    x0, x1 = (int(np.clip(f(ends[:, 0]) + d, 0, w)) for f, d in ((np.min, -4), (np.max, 5)))
+    y0, y1 = (int(np.clip(f(ends[:, 1]) + d, 0, h)) for f, d in ((np.min, -4), (np.max, 5)))
+    yy, xx = np.mgrid[y0:y1, x0:x1] + 0.5
+    along_px = (xx - q[0]) * u[0] + (yy - q[1]) * u[1]
+    across_px = (xx - q[0]) * nrm[0] + (yy - q[1]) * nrm[1]
+    cut = np.zeros_like(border)
+    cut[y0:y1, x0:x1] = (np.abs(along_px) <= 1.0) & (across_px >= -left - 2.0) & (across_px <= right + 2.0)
+
+    passable = _cells(road & ~cut, cell, np.all)
+    hc, wc = passable.shape
+    cy, cx = (np.mgrid[0:hc, 0:wc] + 0.5) * cell
+    along = (cx - q[0]) * u[0] + (cy - q[1]) * u[1]
+    across = (cx - q[0]) * nrm[0] + (cy - q[1]) * nrm[1]
+    on_line = (across >= -left) & (across <= right) & (np.abs(along) <= 3.0 * cell)
+    front = np.flatnonzero(passable & on_line & (along > 0))
+    back = np.flatnonzero(passable & on_line & (along < 0))
+    ahead, behind = geodesic_distance(passable, [(front, along.reshape(-1)[front]),
+                                                 (back, -along.reshape(-1)[back])], cell)
+    total = ahead + behind
+    if not np.isfinite(total).any():
+        def reach(d):
+            if not np.isfinite(d).any():
+                return "0 px"
+            i, j = np.unravel_index(np.argmax(np.where(np.isfinite(d), d, -1.0)), d.shape)
+            return f"{d[i, j]:.0f} px to an end near ({(j + 0.5) * cell:.0f}, {(i + 0.5) * cell:.0f})"
+        raise ValueError(f"{label} is not a closed loop: from the start line at ({sx:.0f}, {sy:.0f}) the road runs "
+                         f"{reach(ahead)} ahead and {reach(behind)} back, and never comes round to the start "
+                         "line again; draw a road that closes on itself")
+    length = float(total[np.isfinite(total)].min())
+    with np.errstate(invalid="ignore", divide="ignore"):
+        progress = np.where(np.isfinite(total), length * ahead / total, np.nan)
+
+    # road cells the shortest paths did not cover (next to walls, on the cut) take their nearest cell's value
+    known = np.isfinite(progress)
+    _, (ni, nj) = ndimage.distance_transform_edt(~known, return_indices=True)
+    arc_field = np.where(_cells(mine, cell, np.any), progress[ni, nj], np.nan).astype(np.float32)
+
+    # points along the road for drawing and checkpoints: the deepest cell of each band of progress, among
+    # cells whose shortest lap is not much longer than the road's (this keeps them out of dead-end branches)
+    ci, cj = np.nonzero(known)
+    deep = field[(ci * cell + cell // 2).clip(0, h - 1) + 1, (cj * cell + cell // 2).clip(0, w - 1) + 1]
+    keep = total[ci, cj] <= length + 4.0 * float(deep.max())
+    ci, cj, deep = ci[keep], cj[keep], deep[keep]
+    band = np.floor(progress[ci, cj] / (2 * cell)).astype(np.int64)
+    order = np.lexsort((-deep, band))
+    first = order[np.unique(band[order], return_index=True)[1]]
+    points = np.stack([(cj[first] + 0.5) * cell, (ci[first] + 0.5) * cell], axis=1)
+    return arc_field, length, points, progress[ci[first], cj[first]], ends
+
+
+# ----------------------------------------------------------------------------------------------
+# The disk cache of built maps
+# ----------------------------------------------------------------------------------------------
+_ARRAYS = ("field", "arc_field", "centerline", "arc", "checkpoint_arc", "checkpoints")
+_SCALARS = ("length", "checkpoint_spacing", "arc_cell", "distance_cap", "start_heading")
+
+
+def _cache_key(data: bytes, color, tolerance, start, heading, centerline) -> str:
+    """A hash of the file's bytes and of everything the built track depends on."""
+    cfg = _cfg()
+    settings = {"version": CACHE_VERSION, "color": [int(c) for c in color], "tolerance": tolerance,
+                "start": list(start), "heading": heading,
+                "centerline": None if centerline is None else hashlib.sha256(centerline.tobytes()).hexdigest(),
+                "map": {k: v for k, v in cfg["map"].items() if k != "cache_dir"},
+                "track": {k: v for k, v in cfg["track"].items() if k != "shapes"}, "car": cfg["car"]}
+    digest = hashlib.sha256(data)
+    digest.update(json.dumps(settings, sort_keys=True, default=str).encode())
+    return digest.hexdigest()
+
+
+def _cache_entry(cache_dir, path: Path, key: str) -> Path | None:
+    if cache_dir is None or cache_dir is False:
+        return None
+    return Path(os.path.expanduser(str(cache_dir))) / f"{path.stem}-{key[:32]}.npz"
+
+
+def _cache_save(track: Track, entry: Path, key: str) -> None:
+    arrays = {k: getattr(track, k).numpy() for k in _ARRAYS}
+    arrays.update({k: np.asarray(getattr(track, k)) for k in _SCALARS})
+    arrays.update(key=np.asarray(key), border=np.packbits(track.border.numpy(), axis=None),
+                  shape=np.asarray(track.border.shape), start=np.asarray(track.start),
+                  start_line=np.asarray(np.zeros((0, 2)) if track.start_line is None else track.start_line.numpy()))
+    tmp = entry.with_name(f".{entry.name}.{os.getpid()}.tmp")
+    try:
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, entry)  # atomic: a reader never sees half an entry
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        warnings.warn(f"could not write the track cache entry {str(entry)!r} ({err}); "
+                      "set map.cache_dir to a writable folder or null", stacklevel=3)
+
+
+def _cache_load(cls, entry: Path, key: str) -> Track | None:
+    """The cached track, or ``None`` when there is none or it cannot be read as a valid entry."""
+    if not entry.is_file():
+        return None
+    try:
+        with np.load(entry, allow_pickle=False) as z:
+            if str(z["key"]) != key:
+                return None
+            h, w = (int(v) for v in z["shape"])
+            track = object.__new__(cls)
+            track.border = torch.from_numpy(np.unpackbits(z["border"], count=h * w).reshape(h, w).astype(bool))
+            track.height, track.width = h, w
+            for k in _ARRAYS:
+                setattr(track, k, torch.from_numpy(np.array(z[k])))
+            for k in _SCALARS:
+                setattr(track, k, z[k].item())
+            track.start = tuple(float(v) for v in z["start"])
+            line = z["start_line"]
+            track.start_line = torch.from_numpy(np.array(line)) if len(line) else None
+        if track.field.shape != (h + 2, w + 2) or track.arc_field.dim() != 2 or track.checkpoints.shape[-1:] != (2,):
+            return None
+        return track
+    except Exception:  # a truncated, corrupt or foreign file: rebuild it (it is only a cache)
+        return None
+
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,14 +1,22 @@
-"""Tests of envs.tracks: ray casting against a pixel-by-pixel march and geometry, PNG maps, built-ins."""
+"""Tests of envs.tracks: ray casting against a pixel-by-pixel march and geometry, built-ins, and hand-drawn
+PNG maps (tests/drawn_maps.py): loading, radars on the raw image, progress along the road over laps, the
+disk cache, the map picture, and the one-line errors of bad maps."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
+import envs.tracks as tracks
+from envs.car import FASTER, LEFT, RIGHT, SLOWER, CarEnv
+from envs.render import load_trajectory, main
 from envs.tracks import Track, distance_to
+from tests import drawn_maps as dm
 
 
 def ring_track(width=300, height=200, inner=60, start=(150.0, 40.0)) -> Track:
@@ -100,38 +108,361 @@ def test_builtin_tracks():
         Track.builtin("paper", width=10)
 
 
-def test_png_round_trip_and_traced_centerline(tmp_path):
+def test_png_round_trip(tmp_path):
     track = ring_track()
     path = track.to_png(tmp_path / "ring.png")
-    loaded = Track.from_png(path, start=(150.0, 40.0), start_heading=0.0)
+    loaded = Track.from_png(path, start=(150.0, 40.0), start_heading=0.0, cache_dir=False)
     assert torch.equal(loaded.border, track.border)
-    # the ridge cuts the square corners (the medial axis runs diagonally there)
-    assert abs(loaded.length - track.length) / track.length < 0.2
+    # the lap is the shortest way round: the island's 2 x (160 + 60) px perimeter, corners cut by a cell
+    assert 440 <= loaded.length < 450
     # progress is defined on every road pixel of the loaded map
     road = (~loaded.border).nonzero()
     assert torch.isfinite(loaded.arc_at(road[:, 1].float() + 0.5, road[:, 0].float() + 0.5)).all()
 
 
-def test_bad_maps_raise(tmp_path):
+# ----------------------------------------------------------------------------------------------
+# Hand-drawn maps
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module", autouse=True)
+def _cache_in_tmp(tmp_path_factory):
+    """Every PNG map of this module is cached in a fresh folder, never in the user's cache."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(tracks._cfg()["map"], "cache_dir", str(tmp_path_factory.mktemp("track-cache")))
+        yield
+
+
+@pytest.fixture(scope="module")
+def maps(tmp_path_factory):
+    """name -> (path, centre line [M, 2] in driving order, start (x, y), heading): drawn once per module."""
+    d = tmp_path_factory.mktemp("maps")
+    s = dm.SMALL_START
+    out = {}
+
+    def add(name, img, centre, start=s[:2], heading=s[2], suffix=".png", **save):
+        path = d / f"{name}{suffix}"
+        Image.fromarray(img).save(path, **save)
+        out[name] = (path, centre, start, heading)
+
+    small, centre = dm.draw(dm.SMALL_SIZE, dm.SMALL, start=s, start_half=50, noise=3.0)
+    add("small", small, centre)
+    add("small_jpeg", small, centre, suffix=".jpg", quality=80)
+    img, _ = dm.draw(dm.SMALL_SIZE, dm.SMALL, start=s, start_half=50, extra_strokes=[dm.SMALL_BRANCH], rgba=True,
+                     transparent_border=True)
+    add("branch_rgba", img, centre)
+    img, open_centre = dm.draw(dm.SMALL_SIZE, dm.SMALL_OPEN, closed=False, start=s, start_half=50)
+    add("open", img, open_centre)
+    img, _ = dm.draw(dm.SMALL_SIZE, dm.SMALL, start=s, start_half=50, extra_strokes=[dm.SMALL_SECOND])
+    add("two_roads", img, centre)
+    img, centre = dm.draw((1920, 1080), dm.MEANDER, start=(860, 950, 0), noise=4.0, seed=1)
+    add("meander", img, centre, start=(860.0, 950.0), heading=0.0)
+    ring = dm.ring(d / "ring.png")
+    phi = np.linspace(0.0, 2 * math.pi, 2000, endpoint=False)
+    out["ring"] = (ring, np.stack([320 + 160 * np.cos(phi), 240 + 160 * np.sin(phi)], 1)[::-1], (320.0, 400.0), 0.0)
+    return out
+
+
+def load(maps, name, **kw) -> Track:
+    path, _, start, heading = maps[name]
+    return Track.from_png(path, start=kw.pop("start", start), start_heading=kw.pop("start_heading", heading), **kw)
+
+
+def raw_border(path, tolerance=64) -> np.ndarray:
+    """The tutorial's test on the raw image, with a tolerance: every channel within it of white (transparent
+    pixels are white)."""
+    img = np.asarray(Image.open(path).convert("RGBA")).astype(float)
+    rgb = np.round(img[..., :3] * img[..., 3:] / 255 + 255 * (1 - img[..., 3:] / 255))
+    return (np.abs(rgb - 255) <= tolerance).all(-1)
+
+
+def march(border: np.ndarray, x: float, y: float, angle: float, max_length: int = 300) -> int:
+    h, w = border.shape
+    length = 0
+    while length < max_length:
+        px, py = math.floor(x + length * math.cos(angle)), math.floor(y - length * math.sin(angle))
+        if not (0 <= px < w and 0 <= py < h) or border[py, px]:
+            break
+        length += 1
+    return length
+
+
+def lap_from_start(centre: np.ndarray, start, step: float = 6.0) -> np.ndarray:
+    """The closed centre line resampled every ``step`` px, starting at its point nearest ``start``."""
+    seg = np.linalg.norm(np.diff(np.vstack([centre, centre[:1]]), axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.arange(0.0, s[-1], step)
+    closed = np.vstack([centre, centre[:1]])
+    pts = np.stack([np.interp(t, s, closed[:, 0]), np.interp(t, s, closed[:, 1])], 1)
+    return np.roll(pts, -int(np.argmin(((pts - np.asarray(start)) ** 2).sum(1))), axis=0)
+
+
+def pursue(env: CarEnv, centre: np.ndarray, steps: int, look: float = 60.0, speed: float = 12.0):
+    """Drive car 0 along ``centre`` (pure pursuit ``look`` px ahead); returns poses [T, 4] and progress [T]."""
+    pts = lap_from_start(centre, env.start, step=4.0)
+    td = env.reset()
+    poses, progress = [], []
+    for _ in range(steps):
+        x, y, heading, v = td["pose"][0].tolist()
+        i = int(np.argmin(((pts - [x, y]) ** 2).sum(1)))
+        tx, ty = pts[(i + int(look / 4.0)) % len(pts)]
+        err = (math.degrees(math.atan2(y - ty, tx - x)) - heading + 180.0) % 360.0 - 180.0
+        a = LEFT if err > 2 else RIGHT if err < -2 else FASTER if v < speed else SLOWER
+        td["action"] = torch.tensor([a])
+        td = env.step(td)["next"]
+        assert not td["done"].any(), f"the test driver crashed at {td['pose'][0].tolist()}"
+        poses.append(td["pose"][0].tolist())
+        progress.append(float(td["progress"]))
+    return np.asarray(poses), np.asarray(progress)
+
+
+@pytest.mark.parametrize("name", ["small", "small_jpeg", "branch_rgba", "ring", "meander"])
+def test_drawn_maps_load(maps, name):
+    track = load(maps, name)
+    _, centre, start, heading = maps[name]
+    drawn = np.linalg.norm(np.diff(np.vstack([centre, centre[:1]]), axis=0), axis=1).sum()
+    # the lap is the shortest way round: less than the drawn centre line, cutting the corners' insides
+    assert 0.6 * drawn < track.length < drawn, (track.length, drawn)
+    if name == "ring":  # the shortest way round an annulus is its inner circle (radius 160 - 45 px)
+        assert abs(track.length - 2 * math.pi * 115) < 0.03 * track.length
+    assert track.start == tuple(start) and track.start_heading == heading
+    assert len(track.checkpoints) == max(1, round(track.length / 250))
+    assert not track.is_border(track.checkpoints[:, 0], track.checkpoints[:, 1]).any()
+    # checkpoints sit where progress is k * spacing (checkpoint 0 is at the start line, where it wraps)
+    got = track.arc_at(track.checkpoints[:, 0], track.checkpoints[:, 1])
+    gap = torch.remainder(got - track.checkpoint_arc + track.length / 2, track.length) - track.length / 2
+    assert gap.abs().max() < 12.0
+    # progress is defined on every road pixel a car can reach
+    road = torch.as_tensor(~raw_border(maps[name][0])).nonzero()
+    ok = torch.isfinite(track.arc_at(road[:, 1].float() + 0.5, road[:, 0].float() + 0.5))
+    assert ok.float().mean() > 0.999
+
+
+def test_diagonal_start_line(maps):
+    # a start line at 45 deg is a diagonal chain of cells: shortest paths must not slip between its corners
+    th = math.radians(45.0)
+    start = (320 + 160 * math.cos(th), 240 + 160 * math.sin(th))  # lower right of the ring, driving up-right
+    track = load(maps, "ring", start=start, start_heading=45.0, cache_dir=False)
+    assert abs(track.length - 2 * math.pi * 115) < 0.03 * track.length
+
+
+def test_thin_diagonal_wall_holds():
+    # a 1 px wall at -45 deg is a staircase of cells: a shortest path must not jump it (knight moves) or slip
+    # through its corners; the lap goes round both of its ends
+    y, x = np.mgrid[0:200, 0:200]
+    frame = (x < 10) | (x >= 190) | (y < 10) | (y >= 190)
+    wall = (x + y == 200) & (x >= 60) & (x <= 140)
+    track = Track(frame | wall, None, (130.0, 130.0), 45.0)
+    assert track.length > 2 * 80 * math.sqrt(2)
+
+
+def test_a_speck_on_the_start_line_does_not_open_it(maps, tmp_path):
+    path, _, start, heading = maps["small"]
+    img = np.asarray(Image.open(path)).copy()
+    img[452:458, 243:250] = 255  # a white speck in the road, on the start line, below the car
+    specked = tmp_path / "speck.png"
+    Image.fromarray(img).save(specked)
+    track = Track.from_png(specked, start=start, start_heading=heading, cache_dir=False)
+    assert abs(track.length - load(maps, "small").length) < 10.0
+
+
+@pytest.mark.parametrize("name", ["small", "small_jpeg", "branch_rgba", "meander"])
+def test_radars_equal_a_pixel_march_on_the_raw_image(maps, name):
+    track = load(maps, name)
+    border = raw_border(maps[name][0])
+    assert np.array_equal(track.border.numpy(), border)
+    g = np.random.default_rng(0)
+    road = np.argwhere(~border)
+    pick = road[g.integers(len(road), size=120)]
+    x, y = pick[:, 1] + g.random(120), pick[:, 0] + g.random(120)
+    a = g.uniform(-math.pi, math.pi, 120)
+    got = track.cast(torch.as_tensor(x), torch.as_tensor(y), torch.as_tensor(a)).numpy()
+    want = np.array([march(border, *v) for v in zip(x, y, a)])
+    assert np.abs(got - want).max() <= 1
+
+
+def test_painted_start_line_and_edges(maps):
+    path, _, (sx, sy), _ = maps["small"]
+    img = np.asarray(Image.open(path).convert("RGB")).astype(int)
+    track = load(maps, "small")
+    green = (img[..., 1] > img[..., 0] + 40)           # the chequered start line
+    grey = (img.min(-1) > 100) & (img.max(-1) < 191)   # anti-aliased edge pixels below the tolerance
+    assert green.sum() > 500 and grey.sum() > 500
+    assert not track.border.numpy()[green].any() and not track.border.numpy()[grey].any()
+    # the tolerance is what makes the noisy near-white border: with none, most of it would be road
+    white = (img.min(-1) >= 191) & (img.min(-1) < 255)
+    assert white.sum() > 100_000 and track.border.numpy()[white].all()
+    exact = tracks._border_mask(path.read_bytes(), "map", np.array([255, 255, 255]), 0)
+    assert not exact[white].any()
+
+
+def test_progress_grows_along_the_road(maps):
+    for name in ("meander", "branch_rgba", "ring"):
+        track = load(maps, name)
+        _, centre, start, _ = maps[name]
+        lap = np.roll(lap_from_start(centre, start), -4, axis=0)  # from 24 px ahead of the start round to it
+        normal = np.roll(lap, -1, 0) - np.roll(lap, 1, 0)
+        normal = np.stack([-normal[:, 1], normal[:, 0]], 1) / np.linalg.norm(normal, axis=1, keepdims=True)
+        for offset in (-20.0, 0.0, 20.0):  # the centre line and a lane either side of it
+            p = torch.as_tensor(lap + offset * normal, dtype=torch.float32)
+            arc = track.arc_at(p[:, 0], p[:, 1]).numpy()
+            assert np.isfinite(arc).all()
+            step = np.diff(arc)
+            wraps = step < -track.length / 2
+            assert wraps.sum() == 1, (name, offset)        # at the start line, once
+            # on the centre line it always grows; a lane hugging a hairpin's sharp inner tip goes round the
+            # tip on a level line of the geodesic distance, where the 2 px cells leave it flat to within 1 px
+            assert (step[~wraps] > (0.0 if offset == 0 else -1.0)).all(), (name, offset, step[~wraps].min())
+            unwrapped = arc + track.length * np.concatenate([[0], np.cumsum(wraps)])
+            assert abs(unwrapped[-1] - unwrapped[0] - track.length) < 0.05 * track.length
+
+
+def test_straight_drive_earns_the_distance(maps):
+    for name, steps in (("meander", 14), ("small", 10)):
+        path, _, start, heading = maps[name]
+        env = CarEnv(batch_size=[1], track=path, start=start, start_heading=heading)
+        td = env.reset()
+        assert td["progress"].item() == 0
+        for _ in range(steps):
+            td["action"] = torch.tensor([FASTER])
+            td = env.step(td)["next"]
+        assert not td["done"].any()
+        ratio = td["progress"].item() / td["distance"].item()
+        assert 0.98 < ratio < 1.01, (name, ratio)
+
+
+@pytest.mark.parametrize("name, steps, laps", [("ring", 260, 3), ("meander", 520, 1)])
+def test_laps_earn_the_lap_length_and_keep_adding(maps, name, steps, laps):
+    path, centre, start, heading = maps[name]
+    env = CarEnv(batch_size=[1], track=path, start=start, start_heading=heading, max_steps=steps + 1)
+    length = env.track.length
+    poses, progress = pursue(env, centre, steps)
+    assert (np.diff(progress) > 0).all()  # driving on, progress never falls
+    # each time the car crosses the start line again, it has earned one more lap length
+    line = env.track.start_line.numpy()
+    u = np.array([math.cos(math.radians(heading)), -math.sin(math.radians(heading))])
+    side = (poses[:, :2] - line.mean(0)) @ u
+    near = np.linalg.norm(poses[:, :2] - line.mean(0), axis=1) < np.linalg.norm(line[1] - line[0])
+    crossings = np.flatnonzero((side[:-1] < 0) & (side[1:] >= 0) & near[1:]) + 1
+    assert len(crossings) == laps
+    for k, i in enumerate(crossings, start=1):
+        assert abs(progress[i] - k * length) < 20.0, (k, progress[i], k * length)
+    assert progress[-1] > laps * length
+
+
+def test_carenv_start_is_where_progress_starts(maps):
+    path, _, _, _ = maps["small"]
+    start, heading = (600.0, 420.0), 0.0
+    env = CarEnv(batch_size=[1], track=path, start=start, start_heading=heading)
+    assert env.start == start and env.track.start == start
+    line = env.track.start_line.numpy()
+    # the start line crosses the road just behind the given start
+    assert abs(line[:, 0].mean() - (start[0] - tracks._cfg()["track"]["progress_cut"])) < 1.0
+    assert line[:, 1].min() < start[1] - 30 and line[:, 1].max() > start[1] + 30
+    assert 0 < env.track.arc_at(torch.tensor([start[0]]), torch.tensor([start[1]])).item() < 10
+    # the tutorial's default start on its 1920 x 1080 maps: its (830, 920) sprite corner + 30 px
+    env = CarEnv(batch_size=[1], track=maps["meander"][0])
+    assert env.start == (860.0, 950.0) and env.start_heading == 0.0
+
+
+def test_centerline_is_still_an_option(maps):
+    path, centre, start, heading = maps["small"]
+    track = Track.from_png(path, start=start, start_heading=heading, centerline=centre[::40], cache_dir=False)
+    drawn = np.linalg.norm(np.diff(np.vstack([centre, centre[:1]]), axis=0), axis=1).sum()
+    assert abs(track.length - drawn) / drawn < 0.01
+    assert track.start_line is None
+
+
+def test_disk_cache(maps, tmp_path, monkeypatch):
+    path, _, start, heading = maps["small"]
+    built = Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path)
+    entries = list(tmp_path.glob("*.npz"))
+    assert len(entries) == 1
+    with np.load(entries[0], allow_pickle=False) as z:  # plain arrays, no pickle
+        assert z["field"].shape == (built.height + 2, built.width + 2)
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("built again")
+
+    with monkeypatch.context() as mp:
+        mp.setattr(tracks, "_geodesic_progress", no_build)
+        cached = Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path)
+        assert cached.__dict__.keys() == built.__dict__.keys()
+        for k, v in built.__dict__.items():
+            w = cached.__dict__[k]
+            if isinstance(v, torch.Tensor):
+                assert v.dtype == w.dtype and np.array_equal(v.numpy(), w.numpy(), equal_nan=True), k
+            else:
+                assert type(v) is type(w) and v == w, k
+        # another start, or another file content, is another entry
+        with pytest.raises(AssertionError, match="built again"):
+            Track.from_png(path, start=(600.0, 420.0), start_heading=heading, cache_dir=tmp_path)
+        other = tmp_path / "other.png"
+        img = np.asarray(Image.open(path)).copy()
+        img[0, 0] = 250
+        Image.fromarray(img).save(other)
+        with pytest.raises(AssertionError, match="built again"):
+            Track.from_png(other, start=start, start_heading=heading, cache_dir=tmp_path)
+    # a corrupt entry is rebuilt (and rewritten), not a crash
+    for garbage in (b"PK\x03\x04 not a zip", entries[0].read_bytes()[:5000]):
+        entries[0].write_bytes(garbage)
+        again = Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path)
+        assert np.array_equal(again.arc_field.numpy(), built.arc_field.numpy(), equal_nan=True)
+        with np.load(entries[0], allow_pickle=False) as z:
+            assert str(z["key"])
+
+
+def one_line_error(maps_or_path, match, **kw):
+    with pytest.raises(ValueError, match=match) as err:
+        Track.from_png(maps_or_path, cache_dir=False, **kw)
+    message = str(err.value)
+    assert "\n" not in message and str(maps_or_path) in message
+    return message
+
+
+def test_bad_maps_raise_one_line_naming_the_file(maps, tmp_path):
+    path, _, start, heading = maps["small"]
+    one_line_error(path, "off the road", start=(5.0, 5.0))
+    one_line_error(path, "outside", start=(5000.0, 5.0))
+    one_line_error(path, "footprint", start=(start[0], start[1] + 36), start_heading=heading)
+    one_line_error(path, "faces a wall .* closer than one step", start=start, start_heading=90)
+    one_line_error(path, "across the road", start=(start[0], start[1] + 15), start_heading=-90)
+    msg = one_line_error(maps["open"][0], "not a closed loop", start=start, start_heading=heading)
+    assert "ahead" in msg and "back" in msg and "px" in msg
+    one_line_error(maps["two_roads"][0], "2 separate roads", start=start, start_heading=heading)
     text = tmp_path / "map.png"
     text.write_text("not an image")
-    with pytest.raises(ValueError, match="not a readable image"):
-        Track.from_png(text)
-    with pytest.raises(ValueError, match="not a file"):
-        Track.from_png(tmp_path / "missing.png")
-    import matplotlib.image as mpimg
-
+    one_line_error(text, "not a readable image")
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    one_line_error(empty, "empty")
     white = tmp_path / "white.png"
-    mpimg.imsave(white, np.full((50, 60, 3), 255, dtype=np.uint8))
-    with pytest.raises(ValueError, match="no road"):
-        Track.from_png(white)
-    ring = ring_track().to_png(tmp_path / "ring.png")
-    with pytest.raises(ValueError, match="off the road"):
-        Track.from_png(ring, start=(5.0, 5.0))
-    with pytest.raises(ValueError, match="outside"):
-        Track.from_png(ring, start=(5000.0, 5.0))
+    Image.fromarray(np.full((50, 60, 3), 250, dtype=np.uint8)).save(white)
+    one_line_error(white, "no road")
+    one_line_error(tmp_path / "missing.png", "not a file")
     for bad in ["white", (300, 0, 0), (1, 2), (0.5, 0, 0)]:
         with pytest.raises(ValueError, match="border_color"):
-            Track.from_png(ring, border_color=bad)
+            Track.from_png(path, border_color=bad)
+    for bad in [-1, 256, 2.5, True]:
+        with pytest.raises(ValueError, match="tolerance"):
+            Track.from_png(path, tolerance=bad)
     with pytest.raises(ValueError, match="no road"):
         Track(np.ones((20, 20), dtype=bool), [(1, 1), (5, 1), (5, 5)], (2, 2))
+
+
+def test_render_cli_draws_the_map_and_a_winner(maps, tmp_path, capsys):
+    path, centre, start, heading = maps["small"]
+    winner = tmp_path / "winner.npy"
+    np.save(winner, np.c_[centre[::50], np.zeros((len(centre[::50]), 2))])
+    out = tmp_path / "map.png"
+    assert main(["--track", str(path), "--start", *map(str, start), "--render", str(out), "--winner", str(winner)]) == 0
+    assert Image.open(out).size[0] >= 900
+    assert "loaded in" in capsys.readouterr().out
+    as_json = tmp_path / "winner.json"
+    as_json.write_text(json.dumps({"trajectory": centre[::50].tolist()}))
+    assert np.allclose(load_trajectory(as_json), load_trajectory(winner))
+    bad = tmp_path / "bad.npy"
+    np.save(bad, np.zeros(3))
+    with pytest.raises(SystemExit) as exit_:
+        main(["--track", str(path), "--start", *map(str, start), "--render", str(out), "--winner", str(bad)])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "bad.npy" in err
