@@ -1,26 +1,35 @@
-"""The car-with-radars task (paper Sec. "Car Navigation (NEAT)", Appendix B; SPEC.md "envs/car").
+"""The car-with-radars task (paper Sec. "Car Navigation (NEAT)", Appendix B).
 
-A batch-locked TorchRL env: ``B`` independent cars on one :class:`envs.tracks.Track`, stepped as
-tensors with no window. Per step each car applies one of 4 actions (``0`` turn left 10 deg, ``1``
-turn right 10 deg, ``2`` slow down 2 px/step (min 12), ``3`` speed up 2 (max from the config)),
+A batch-locked TorchRL env: independent cars (any batch shape ``*B``: ``[]``, the default, is one
+car) on one :class:`envs.tracks.Track`, stepped as tensors with no window. Per step each car
+applies one of 4 actions (``0`` turn left 10 deg, ``1`` turn right 10 deg, ``2`` slow down
+2 px/step (min 12), ``3`` speed up 2 (max from the config)),
 moves ``speed`` px along its new heading, crashes (``terminated``) when any corner of its 40 x 40 px
 square lies on a border pixel, and reads 5 radars at -90, -45, 0, 45, 90 deg (max 300 px) with
 angle noise ``angle_noise`` (deg, on each ray's direction) and distance noise ``distance_noise``
 (px, on each reading; readings are not clipped). Episodes end after ``max_steps`` (``truncated``).
 
-Keys: ``observation`` ``[B, 5]`` the noisy readings (what the net sees), ``true_radar`` ``[B, 5]``,
-``pose`` ``[B, 4]`` = (x, y, heading deg, speed) (evaluation only), ``speed`` ``[B, 1]`` (odometry
-the filters may use), ``progress`` ``[B, 1]`` px along the centre line since the start (laps
-included, negative when driving backwards), ``checkpoints`` ``[B, 1]`` passed, ``laps`` ``[B, 1]``,
-``distance`` ``[B, 1]`` px travelled. Reward = progress gained this step + ``checkpoint_bonus``
-per new checkpoint, so the episode return is the NEAT fitness of SPEC.md (it grows with laps and
-speed and does not saturate). A checkpoint counts once, the first time the car's furthest
+Keys: ``observation`` ``[*B, 5]`` the noisy readings (what the net sees), ``true_radar`` ``[*B, 5]``,
+``pose`` ``[*B, 4]`` = (x, y, heading deg, speed) (evaluation only), ``speed`` ``[*B, 1]`` (odometry
+the filters may use), ``progress`` ``[*B, 1]`` px along the centre line since the start (laps
+included, negative when driving backwards), ``best_progress`` ``[*B, 1]`` the furthest progress so
+far, ``checkpoints`` ``[*B, 1]`` passed, ``laps`` ``[*B, 1]``, ``distance`` ``[*B, 1]`` px travelled,
+``episode_steps`` ``[*B, 1]``. Reward = progress gained this step + ``checkpoint_bonus`` per new
+checkpoint, so the episode return is the NEAT fitness of the paper's car task (it grows with laps
+and speed and does not saturate). A checkpoint counts once, the first time the car's furthest
 progress passes it.
+
+State: the env is stateless in TorchRL's sense (as its pendulum tutorial). The episode state is
+``pose``, ``progress``, ``best_progress``, ``distance``, ``checkpoints`` and ``episode_steps``,
+registered in both the observation and the state spec; ``step(td)`` continues from the state in
+``td``, so a rollout, a collector and a checkpoint of the last tensordict all carry it. The env
+object holds only the track and its noise generator ``env.generator`` (seeded by ``seed=`` or
+:meth:`set_seed`; without either, by one draw of torch's global RNG).
 
 Heading convention: image pixels (x right, y down); heading 0 points to +x, positive headings
 turn left (counter-clockwise on screen); ``pose`` holds degrees wrapped to [-180, 180).
 
-Actions: ``Categorical(4)`` indices ``[B]`` or ``[B, 1]``, or one-hot ``[B, 4]`` (the argmax is used).
+Actions: ``Categorical(4)`` indices ``[*B]`` or ``[*B, 1]``, or one-hot ``[*B, 4]`` (the argmax is used).
 
 Filters (``env.state_space_model(kind=...)``, used by ``torchpf.ParticleFilterTransform``):
 
@@ -39,17 +48,20 @@ Filters (``env.state_space_model(kind=...)``, used by ``torchpf.ParticleFilterTr
 Example::
 
     >>> from envs.car import CarEnv
-    >>> env = CarEnv(batch_size=[8], angle_noise=10.0, distance_noise=25.0)
-    >>> env.set_seed(0)
+    >>> env = CarEnv(batch_size=[8], angle_noise=10.0, distance_noise=25.0, seed=0)
     >>> td = env.rollout(20, break_when_any_done=False)
     >>> td["next", "observation"].shape, td["next", "reward"].shape
     (torch.Size([8, 20, 5]), torch.Size([8, 20, 1]))
     >>> from torchrl.envs import TransformedEnv
-    >>> from torchpf.transforms import ParticleFilterTransform
+    >>> from torchpf import KalmanFilterTransform, ParticleFilterTransform
     >>> penv = TransformedEnv(CarEnv(batch_size=[8], distance_noise=25.0),
     ...                       ParticleFilterTransform(num_particles=30, seed=0))
-    >>> penv.rollout(5, break_when_any_done=False)["next", "measurement"].shape
-    torch.Size([8, 5, 5])
+    >>> td = penv.rollout(5, break_when_any_done=False)
+    >>> td["next", "measurement"].shape, td["next", "pf", "ess"].shape
+    (torch.Size([8, 5, 5]), torch.Size([8, 5, 5]))
+    >>> kenv = TransformedEnv(CarEnv(distance_noise=25.0), KalmanFilterTransform())  # one car, 5 Kalman filters
+    >>> kenv.rollout(5, break_when_any_done=False)["next", "kf", "log_evidence"].shape
+    torch.Size([5, 5])
 """
 
 from __future__ import annotations
@@ -58,26 +70,27 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from envs.grid import as_batch_size, read_state
 from envs.tracks import Track
 from envs.tracks import _cfg as _track_cfg
 from torchpf.models import (
     AdditiveGaussianDynamics,
-    GaussianObservation,
     GaussianPrior,
+    LinearGaussianObservation,
     StateSpaceModel,
     wrap_angle,
 )
 
 NUM_ACTIONS = 4
 LEFT, RIGHT, SLOWER, FASTER = range(NUM_ACTIONS)
+STATE_KEYS = ("pose", "progress", "best_progress", "distance", "checkpoints", "episode_steps")
 
 
 def _cfg() -> dict:
@@ -94,8 +107,13 @@ def _nonneg(name: str, value) -> float:
     return v
 
 
-def resolve_track(track) -> Track:
-    """``"default"``, a built-in name, a :class:`Track` or a PNG path -> a :class:`Track`."""
+def resolve_track(track, start=None, start_heading=None) -> Track:
+    """``"default"``, a built-in name, a :class:`Track` or a map image path -> a :class:`Track`.
+
+    A map image is built with its progress measured from ``start`` / ``start_heading`` (the car's centre in
+    px, deg; default the config's ``map.start``, the tutorial's), see :meth:`Track.from_png`; a built-in or
+    a given :class:`Track` keeps its own, and the env measures progress from its own start on it.
+    """
     if isinstance(track, Track):
         return track
     if isinstance(track, (str, Path)):
@@ -106,22 +124,25 @@ def resolve_track(track) -> Track:
         if name in cfg["track"]["shapes"]:
             return Track.builtin(name)
         if Path(name).suffix.lower() == ".png" or Path(name).is_file():
-            return Track.from_png(name)
+            return Track.from_png(name, start=start, start_heading=start_heading)
         raise ValueError(f"track must be 'default', a built-in name {sorted(cfg['track']['shapes'])}, "
                          f"a Track or a PNG path; got {track!r}")
     raise ValueError(f"track must be 'default', a built-in name, a Track or a PNG path; got {track!r}")
 
 
-def action_index(action: Tensor, batch_size: int | None = None) -> Tensor:
-    """Action indices ``[B]`` from indices ``[B]`` / ``[B, 1]`` or a one-hot ``[B, 4]`` (argmax)."""
-    if action.dim() >= 1 and action.shape[-1] == NUM_ACTIONS and (
-            action.dim() >= 2 or (batch_size is not None and batch_size != NUM_ACTIONS)):
+def action_index(action: Tensor, batch_dims: int = 1) -> Tensor:
+    """Action indices ``[*B]`` from indices ``[*B]`` / ``[*B, 1]`` or a one-hot ``[*B, 4]`` (argmax);
+    ``batch_dims`` (the length of ``*B``) tells the forms apart."""
+    if action.dim() == batch_dims + 1 and action.shape[-1] == NUM_ACTIONS:
         return action.argmax(-1)
-    if action.dim() >= 2 and action.shape[-1] == 1:
+    if action.dim() == batch_dims + 1 and action.shape[-1] == 1:
         action = action.squeeze(-1)
+    if action.dim() != batch_dims:
+        raise ValueError(f"action of shape {tuple(action.shape)} is neither indices [*B] or [*B, 1] nor one-hot "
+                         f"[*B, {NUM_ACTIONS}] for a batch of {batch_dims} dims")
     a = action.long()
     if action.is_floating_point() and bool((a != action).any()):
-        raise ValueError("action must hold integer indices in 0..3 or a one-hot [B, 4]")
+        raise ValueError("action must hold integer indices in 0..3 or a one-hot [*B, 4]")
     return a
 
 
@@ -129,7 +150,7 @@ class CarEnv(EnvBase):
     """``B`` cars with 5 noisy radars on a track; see the module docstring.
 
     Args:
-        batch_size: ``[B]``, the number of cars.
+        batch_size: the cars' batch shape: ``[]`` (default, one car), an int ``B``, ``[B]``, ``[B1, B2]``.
         track: ``"default"`` (the config's, ``"paper"``), a built-in name, a :class:`Track` or a PNG path.
         start: (x, y) px of the car's centre (default: the track's start), must be on the road.
         start_heading: deg (default: the track's).
@@ -137,31 +158,26 @@ class CarEnv(EnvBase):
         distance_noise: sigma_d in px on each reading.
         max_speed, max_steps: default from ``configs/car.yaml``.
         device: where the tensors live.
+        seed: seed of ``env.generator`` (``None``: one draw of torch's global RNG).
     """
 
     batch_locked = True
 
-    def __init__(self, batch_size: Sequence[int] | int = (1,), track="default", start=None, start_heading=None,
+    def __init__(self, batch_size: Sequence[int] | int = (), track="default", start=None, start_heading=None,
                  angle_noise: float | None = None, distance_noise: float | None = None,
-                 max_speed: float | None = None, max_steps: int | None = None, device=None):
+                 max_speed: float | None = None, max_steps: int | None = None, device=None,
+                 seed: int | None = None):
         cfg = _cfg()
-        if isinstance(batch_size, int) and not isinstance(batch_size, bool):
-            batch_size = [batch_size]
-        try:
-            bs = torch.Size(batch_size)
-        except (TypeError, ValueError):
-            raise ValueError(f"batch_size must be [B], got {batch_size!r}") from None
-        if len(bs) != 1 or bs[0] <= 0:
-            raise ValueError(f"batch_size must be [B] with B >= 1 (one dim: the cars), got {batch_size!r}")
+        bs = as_batch_size(batch_size)
         super().__init__(batch_size=bs, device=device)
-        self.num_cars = bs[0]
+        self.num_cars = bs.numel()
         dev = self.device if self.device is not None else torch.device("cpu")
         self._dev = dev
 
-        self.track = resolve_track(track).to(dev)
+        self.track = resolve_track(track, start, start_heading).to(dev)
         car = cfg["car"]
         sx, sy = self.track.start if start is None else start
-        self.start = self.track._check_start((sx, sy), self.track.name)
+        self.start = self.track._check_start((sx, sy))
         self.start_heading = float(self.track.start_heading if start_heading is None else start_heading)
         if not math.isfinite(self.start_heading):
             raise ValueError(f"start_heading must be a finite number of degrees, got {start_heading!r}")
@@ -197,38 +213,34 @@ class CarEnv(EnvBase):
         arc0 = self.track.arc_at(x0, y0)
         self._start_arc = float(arc0) if torch.isfinite(arc0).all() else 0.0
 
-        self.rng = torch.Generator(device=dev)
-        self.rng.manual_seed(int(torch.empty((), dtype=torch.int64).random_().item()))
-        b = self.num_cars
-        z = torch.zeros(b, device=dev)
-        self._x, self._y, self._h, self._v = z.clone(), z.clone(), z.clone(), z.clone()
-        self._steps = torch.zeros(b, dtype=torch.long, device=dev)
-        self._progress, self._best, self._distance = z.clone(), z.clone(), z.clone()
-        self._last_arc = z.clone()
-        self._checkpoints = torch.zeros(b, dtype=torch.long, device=dev)
+        self.generator = torch.Generator(device=dev)
+        self._set_seed(seed)
         self._make_specs()
 
     # -- specs -----------------------------------------------------------------------------------
     def _make_specs(self) -> None:
-        b, dev = self.num_cars, self._dev
+        b, dev = tuple(self.batch_size), self._dev
         f32 = torch.float32
         self.observation_spec = Composite(
-            observation=Unbounded((b, 5), dtype=f32, device=dev),
-            true_radar=Unbounded((b, 5), dtype=f32, device=dev),
-            pose=Unbounded((b, 4), dtype=f32, device=dev),
-            speed=Unbounded((b, 1), dtype=f32, device=dev),
-            progress=Unbounded((b, 1), dtype=f32, device=dev),
-            distance=Unbounded((b, 1), dtype=f32, device=dev),
-            checkpoints=Unbounded((b, 1), dtype=torch.int64, device=dev),
-            laps=Unbounded((b, 1), dtype=torch.int64, device=dev),
-            shape=(b,), device=dev)
-        self.action_spec = Categorical(NUM_ACTIONS, shape=(b,), dtype=torch.int64, device=dev)
-        self.reward_spec = Unbounded((b, 1), dtype=f32, device=dev)
+            observation=Unbounded((*b, 5), dtype=f32, device=dev),
+            true_radar=Unbounded((*b, 5), dtype=f32, device=dev),
+            pose=Unbounded((*b, 4), dtype=f32, device=dev),
+            speed=Unbounded((*b, 1), dtype=f32, device=dev),
+            progress=Unbounded((*b, 1), dtype=f32, device=dev),
+            best_progress=Unbounded((*b, 1), dtype=f32, device=dev),
+            distance=Unbounded((*b, 1), dtype=f32, device=dev),
+            checkpoints=Unbounded((*b, 1), dtype=torch.int64, device=dev),
+            laps=Unbounded((*b, 1), dtype=torch.int64, device=dev),
+            episode_steps=Bounded(0, self.max_steps, (*b, 1), dtype=torch.int64, device=dev),
+            shape=b, device=dev)
+        self.state_spec = Composite({k: self.observation_spec[k].clone() for k in STATE_KEYS}, shape=b, device=dev)
+        self.action_spec = Categorical(NUM_ACTIONS, shape=b, dtype=torch.int64, device=dev)
+        self.reward_spec = Unbounded((*b, 1), dtype=f32, device=dev)
         self.full_done_spec = Composite(
-            done=Categorical(2, (b, 1), dtype=torch.bool, device=dev),
-            terminated=Categorical(2, (b, 1), dtype=torch.bool, device=dev),
-            truncated=Categorical(2, (b, 1), dtype=torch.bool, device=dev),
-            shape=(b,), device=dev)
+            done=Categorical(2, (*b, 1), dtype=torch.bool, device=dev),
+            terminated=Categorical(2, (*b, 1), dtype=torch.bool, device=dev),
+            truncated=Categorical(2, (*b, 1), dtype=torch.bool, device=dev),
+            shape=b, device=dev)
 
     # -- physics ---------------------------------------------------------------------------------
     def _crashed(self, x: Tensor, y: Tensor, h: Tensor) -> Tensor:
@@ -239,97 +251,98 @@ class CarEnv(EnvBase):
 
     def cast(self, x: Tensor, y: Tensor, heading: Tensor, angle_noise: float = 0.0) -> Tensor:
         """The 5 radar distances ``[*S, 5]`` for poses ``[*S]`` (heading in rad), rays perturbed by
-        ``N(0, angle_noise deg)`` each when ``angle_noise > 0`` (drawn from ``self.rng``)."""
+        ``N(0, angle_noise deg)`` each when ``angle_noise > 0`` (drawn from ``self.generator``)."""
         a = heading.unsqueeze(-1) + self.radar_angles
         if angle_noise > 0:
-            a = a + math.radians(angle_noise) * torch.randn(a.shape, generator=self.rng, device=a.device)
+            a = a + math.radians(angle_noise) * torch.randn(a.shape, generator=self.generator, device=a.device)
         return self.track.cast(x.unsqueeze(-1), y.unsqueeze(-1), a, self.max_length)
 
-    def _readings(self) -> tuple[Tensor, Tensor]:
+    def _readings(self, x: Tensor, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+        """(noisy, true) readings ``[*B, 5]`` at poses ``[*B]`` (heading in rad)."""
         if self.angle_noise > 0:  # the true and the perturbed rays in one batched cast
-            a = self._h.unsqueeze(-1) + self.radar_angles
-            a_noisy = a + math.radians(self.angle_noise) * torch.randn(a.shape, generator=self.rng, device=a.device)
-            both = self.track.cast(self._x.unsqueeze(-1), self._y.unsqueeze(-1), torch.cat([a, a_noisy], -1),
-                                   self.max_length)
-            true, noisy = both[:, :5], both[:, 5:]
+            a = h.unsqueeze(-1) + self.radar_angles
+            a_noisy = a + math.radians(self.angle_noise) * torch.randn(a.shape, generator=self.generator,
+                                                                       device=a.device)
+            both = self.track.cast(x.unsqueeze(-1), y.unsqueeze(-1), torch.cat([a, a_noisy], -1), self.max_length)
+            true, noisy = both[..., :5], both[..., 5:]
         else:
-            true = noisy = self.cast(self._x, self._y, self._h)
+            true = noisy = self.cast(x, y, h)
         if self.distance_noise > 0:
-            noisy = noisy + self.distance_noise * torch.randn(noisy.shape, generator=self.rng, device=noisy.device)
+            noisy = noisy + self.distance_noise * torch.randn(noisy.shape, generator=self.generator,
+                                                              device=noisy.device)
         return noisy, true
 
-    def _output(self, observation: Tensor, true: Tensor) -> TensorDict:
-        heading_deg = torch.rad2deg(wrap_angle(self._h))
-        laps = torch.div(self._progress, self.track.length, rounding_mode="floor").long()
+    def _output(self, x: Tensor, y: Tensor, h: Tensor, v: Tensor, progress: Tensor, best: Tensor,
+                distance: Tensor, checkpoints: Tensor, steps: Tensor) -> TensorDict:
+        """The observation tensordict of poses ``[*B]`` (heading in rad, wrapped to [-pi, pi)) and the
+        counters (``[*B]``, or ``[*B, 1]`` for ``distance`` and ``steps``), with fresh readings."""
+        observation, true = self._readings(x, y, h)
+        laps = torch.div(progress, self.track.length, rounding_mode="floor").long()
         return TensorDict({
             "observation": observation, "true_radar": true,
-            "pose": torch.stack([self._x, self._y, heading_deg, self._v], -1),
-            "speed": self._v.unsqueeze(-1), "progress": self._progress.unsqueeze(-1),
-            "distance": self._distance.unsqueeze(-1), "checkpoints": self._checkpoints.unsqueeze(-1),
-            "laps": laps.unsqueeze(-1),
+            "pose": torch.stack([x, y, torch.rad2deg(h), v], -1),
+            "speed": v.unsqueeze(-1), "progress": progress.unsqueeze(-1), "best_progress": best.unsqueeze(-1),
+            "distance": distance, "checkpoints": checkpoints.unsqueeze(-1), "laps": laps.unsqueeze(-1),
+            "episode_steps": steps,
         }, batch_size=self.batch_size, device=self.device)
 
     # -- EnvBase hooks ---------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        m = torch.ones(self.num_cars, dtype=torch.bool, device=self._dev) if mask is None else \
-            mask.reshape(self.num_cars).to(self._dev)
+        # Every row gets a fresh episode; on a partial reset (a "_reset" mask) TorchRL's reset keeps the
+        # rows not masked from the tensordict passed in, so their state is never touched.
+        shape, dev = self.batch_size, self._dev
 
-        def put(buf: Tensor, value) -> Tensor:
-            return torch.where(m, torch.as_tensor(value, dtype=buf.dtype, device=buf.device), buf)
+        def full(value, dtype=torch.float32, trailing=()):
+            return torch.full((*shape, *trailing), value, dtype=dtype, device=dev)
 
-        self._x, self._y = put(self._x, self.start[0]), put(self._y, self.start[1])
-        self._h, self._v = put(self._h, math.radians(self.start_heading)), put(self._v, self.start_speed)
-        self._steps = put(self._steps, 0)
-        self._progress, self._best = put(self._progress, 0.0), put(self._best, 0.0)
-        self._distance, self._last_arc = put(self._distance, 0.0), put(self._last_arc, self._start_arc)
-        self._checkpoints = put(self._checkpoints, 0)
-        out = self._output(*self._readings())
-        false = torch.zeros(self.num_cars, 1, dtype=torch.bool, device=self._dev)
+        heading = math.radians((self.start_heading + 180.0) % 360.0 - 180.0)
+        out = self._output(full(self.start[0]), full(self.start[1]), full(heading),
+                           full(self.start_speed), full(0.0), full(0.0), full(0.0, trailing=(1,)),
+                           full(0, torch.int64), full(0, torch.int64, (1,)))
+        false = full(False, torch.bool, (1,))
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        a = action_index(tensordict.get("action"), self.num_cars).to(self._dev).reshape(self.num_cars)
+        pose, progress, best, distance, checkpoints, steps = read_state(self, tensordict, STATE_KEYS)
+        shape = self.batch_size
+        a = action_index(tensordict.get("action"), len(shape)).to(self._dev).reshape(shape)
         if bool(((a < 0) | (a >= NUM_ACTIONS)).any()):
-            raise ValueError(f"actions must be indices in 0..{NUM_ACTIONS - 1}, got {a.tolist()}")
+            raise ValueError(f"actions must be indices in 0..{NUM_ACTIONS - 1}, got {a.unique().tolist()}")
+        x, y, heading_deg, v = pose.unbind(-1)
         turn = torch.where(a == LEFT, self.turn, torch.where(a == RIGHT, -self.turn, 0.0))
         dv = torch.where(a == SLOWER, -self.speed_step, torch.where(a == FASTER, self.speed_step, 0.0))
-        self._h = wrap_angle(self._h + turn)
-        self._v = (self._v + dv).clamp(self.min_speed, self.max_speed)
-        self._x = self._x + self._v * self._h.cos()
-        self._y = self._y - self._v * self._h.sin()
-        self._distance = self._distance + self._v
-        crashed = self._crashed(self._x, self._y, self._h)
+        h = wrap_angle(torch.deg2rad(heading_deg) + turn)
+        v = (v + dv).clamp(self.min_speed, self.max_speed)
+        x = x + v * h.cos()
+        y = y - v * h.sin()
+        crashed = self._crashed(x, y, h)
 
+        # progress: the signed arc gained since the last on-road position (whose arc is the start's arc
+        # plus the progress so far, modulo a lap); nothing is gained off the road
         length = self.track.length
-        arc = self.track.arc_at(self._x, self._y)
-        valid = torch.isfinite(arc)
-        ds = torch.remainder(arc - self._last_arc + length / 2.0, length) - length / 2.0
-        ds = torch.where(valid, ds, torch.zeros_like(ds))
-        self._last_arc = torch.where(valid, arc, self._last_arc)
-        self._progress = self._progress + ds
-        self._best = torch.maximum(self._best, self._progress)
+        progress = progress[..., 0]
+        arc = self.track.arc_at(x, y)
+        ds = torch.remainder(arc - (self._start_arc + progress) + length / 2.0, length) - length / 2.0
+        ds = torch.where(torch.isfinite(arc), ds, torch.zeros_like(ds))
+        progress = progress + ds
+        best = torch.maximum(best[..., 0], progress)
         spacing = self.track.checkpoint_spacing
-        passed = (torch.floor((self._start_arc + self._best) / spacing)
-                  - math.floor(self._start_arc / spacing)).long()
-        new = passed - self._checkpoints
-        self._checkpoints = passed
-        reward = ds + self.checkpoint_bonus * new.float()
+        passed = (torch.floor((self._start_arc + best) / spacing) - math.floor(self._start_arc / spacing)).long()
+        reward = ds + self.checkpoint_bonus * (passed - checkpoints[..., 0]).float()
 
-        self._steps = self._steps + 1
-        out = self._output(*self._readings())
+        steps = steps + 1
+        out = self._output(x, y, h, v, progress, best, distance + v.unsqueeze(-1), passed, steps)
         terminated = crashed.unsqueeze(-1)
-        truncated = (self._steps >= self.max_steps).unsqueeze(-1) & ~terminated
+        truncated = (steps >= self.max_steps) & ~terminated
         out.update({"reward": reward.unsqueeze(-1), "terminated": terminated, "truncated": truncated,
                     "done": terminated | truncated})
         return out
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
-            self.rng.seed()
-        else:
-            self.rng.manual_seed(int(seed))
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self.generator.manual_seed(int(seed))
 
     # -- filters ---------------------------------------------------------------------------------
     def state_space_model(self, kind: str = "radar") -> StateSpaceModel:
@@ -358,10 +371,9 @@ class _CarControl(nn.Module):
     def _setup_control(self, env: CarEnv) -> None:
         self.turn, self.speed_step = env.turn, env.speed_step
         self.min_speed, self.max_speed = env.min_speed, env.max_speed
-        self.num_cars = env.num_cars
 
     def car_control(self, tensordict) -> Tensor:
-        a = action_index(tensordict.get("action"), self.num_cars)
+        a = action_index(tensordict.get("action"), tensordict.batch_dims)
         speed = tensordict.get("speed")[..., 0]
         a = a.reshape(speed.shape)
         turn = torch.where(a == LEFT, self.turn, torch.where(a == RIGHT, -self.turn, 0.0))
@@ -384,12 +396,26 @@ class ReadingPrior(nn.Module):
         eps = torch.randn((*shape, 1), generator=generator, device=observation.device, dtype=observation.dtype)
         return observation.unsqueeze(-2) + self.sigma * eps
 
+    def moments(self, batch_shape, observation: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """The same prior as a Gaussian for the Kalman filter: mean ``[*B, 1]``, covariance ``[*B, 1, 1]``
+        (without a reading, the mean and variance of the uniform)."""
+        if observation is None:
+            mean, var = torch.full((*batch_shape, 1), self.max_length / 2.0), self.max_length ** 2 / 12.0
+        else:
+            mean, var = observation.clone(), self.sigma ** 2
+        return mean, torch.full((*mean.shape, 1), var, dtype=mean.dtype, device=mean.device)
+
 
 class LocalWallDynamics(nn.Module):
-    """Turn-aware prediction of the 5 readings (see the module docstring); ``[*B, 5, N, 1]``.
+    """Turn-aware prediction of the 5 readings (see the module docstring): particles ``[*B, 5, N, 1]``,
+    or the Kalman filter's means ``[*B, 5, 1]``.
 
     ``control [*B, 5, 2]`` = (turn rad, speed px) of the step. Noise per radar: ``N(0, process^2 +
     turn^2)`` with the turn term on turning steps only (``process_sigma``, ``turn_sigma``: ``[5]``).
+
+    With the local walls fixed by the current estimates, each predicted reading is an affine function
+    of the reading before (its hit point slides along the wall): :meth:`jacobian` is its slope, so the
+    per-radar Kalman filter under this prediction is an exact 1-D Kalman filter for that step.
     """
 
     def __init__(self, angles: Tensor, max_length: float, process_sigma: float, turn_sigma: float):
@@ -401,8 +427,24 @@ class LocalWallDynamics(nn.Module):
         self.register_buffer("turn_sigma", torch.as_tensor(turn_sigma, dtype=torch.float32).expand(n).clone())
         self.state_dim = 1
 
-    def mean(self, particles: Tensor, control: Tensor) -> Tensor:
-        d = particles[..., 0]                                    # [*B, 5, N]
+    def mean(self, states: Tensor, control: Tensor) -> Tensor:
+        particles = states.dim() > control.dim()                 # [*B, 5, N, 1], else the KF's [*B, 5, 1]
+        s = self._intersect(states[..., 0] if particles else states, control)[0]
+        return s.unsqueeze(-1) if particles else s
+
+    def jacobian(self, mean: Tensor, control: Tensor) -> Tensor:
+        """``d mean / d state`` at the Kalman filter's means ``[*B, 5, 1]``: ``[*B, 5, 1, 1]``."""
+        return self._intersect(mean, control, slope=True)[1].unsqueeze(-1)
+
+    def covariance(self, control: Tensor) -> Tensor:
+        """Process noise variance ``[*B, 5, 1, 1]`` of the step ``control``."""
+        turning = (control[..., 0:1] != 0).to(self.process_sigma.dtype)          # [*B, 5, 1]
+        var = self.process_sigma.square()[:, None] + turning * self.turn_sigma.square()[:, None]
+        return var.unsqueeze(-1)
+
+    def _intersect(self, d: Tensor, control: Tensor, slope: bool = False) -> tuple[Tensor, Tensor | None]:
+        """Predicted readings ``[*B, 5, N]`` of readings ``d [*B, 5, N]``, and (``slope=True``) their slopes
+        in ``d``."""
         alpha = self.angles.to(d.dtype)                          # [5]
         m = d.mean(-1)                                           # [*B, 5]: the local map
         hx, hy = m * alpha.cos(), m * alpha.sin()                # hit points of the means, car frame
@@ -425,22 +467,30 @@ class LocalWallDynamics(nn.Module):
         den = rx * ty - ry * tx
         num = (px - ox) * ty - (py - oy) * tx
         ok = den.abs() > 1e-3 * (tx.square() + ty.square()).sqrt()
-        s = torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), torch.full_like(d, self.max_length))
+        safe_den = torch.where(ok, den, torch.ones_like(den))
+        s = torch.where(ok, num / safe_den, torch.full_like(d, self.max_length))
+        ds = None
+        if slope:  # beyond the wall's reach (behind the car, or past max_length) the reading is max_length: flat
+            inside = ok & (s >= 0) & (s <= self.max_length)
+            ds = torch.where(inside, (alpha.cos().unsqueeze(-1) * ty - alpha.sin().unsqueeze(-1) * tx) / safe_den,
+                             torch.zeros_like(d))
         s = torch.where(s < 0, torch.full_like(s, self.max_length), s)
-        return s.clamp(0.0, self.max_length).unsqueeze(-1)
+        return s.clamp(0.0, self.max_length), ds
 
     def sample(self, particles: Tensor, control: Tensor, generator=None) -> Tensor:
         mean = self.mean(particles, control)
-        turning = (control[..., 0:1] != 0).unsqueeze(-1).to(mean.dtype)     # [*B, 5, 1, 1]
-        p2 = self.process_sigma.to(mean.dtype).square()[:, None, None]
-        t2 = self.turn_sigma.to(mean.dtype).square()[:, None, None]
-        sigma = (p2 + turning * t2).sqrt()
+        sigma = self.covariance(control).to(mean.dtype).sqrt()                # [*B, 5, 1, 1]
         eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
         return mean + sigma * eps
 
 
 class RadarFilterModel(StateSpaceModel, _CarControl):
-    """One PF per radar (model ``batch_shape (5,)``, D = 1): the paper's filter, turn-aware."""
+    """One filter per radar (model ``batch_shape (5,)``, D = 1): the paper's filter, turn-aware.
+
+    Linear-Gaussian given the local walls (see :class:`LocalWallDynamics`), so
+    ``KalmanFilterTransform()`` runs the matching per-radar Kalman filter: the baseline for the
+    per-radar particle filter.
+    """
 
     def __init__(self, env: CarEnv):
         fcfg = _cfg()["filter"]["radar"]
@@ -450,7 +500,7 @@ class RadarFilterModel(StateSpaceModel, _CarControl):
             prior=ReadingPrior(sigma, env.max_length),
             dynamics=LocalWallDynamics(env.radar_angles.cpu(), env.max_length, fcfg["process_sigma"],
                                        fcfg["turn_sigma"]),
-            observation=GaussianObservation(lambda s: s, 1, sigma),
+            observation=LinearGaussianObservation(1, sigma),
             observation_key="observation", batch_shape=(5,))
         self._setup_control(env)
         self.num_particles = int(fcfg["num_particles"])
@@ -557,38 +607,18 @@ class CenteringPolicy(TensorDictModuleBase):
 
 def plot_track(track: Track, trajectories=None, path="track.png", title: str | None = None,
                labels: Sequence[str] | None = None) -> Path:
-    """Draw ``track`` (road, centre line, checkpoints, start) and car ``trajectories`` to a PNG.
+    """Draw ``track`` (road, progress field, checkpoints, start, the car and its radars there) and car
+    ``trajectories`` to a picture; see :func:`envs.render.draw_track`. Returns the path.
 
     ``trajectories``: a tensor/array ``[B, T, >=2]`` or ``[T, >=2]`` of (x, y, ...) (e.g. the
-    ``pose`` key of a rollout), or a list of ``[T, >=2]`` arrays. Returns the path.
+    ``pose`` key of a rollout), or a list of ``[T, >=2]`` arrays.
     """
-    import matplotlib
+    from envs.render import draw_track
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    return draw_track(track, path, trajectories=trajectories, title=title, labels=labels)
 
-    fig, ax = plt.subplots(figsize=(7, 7 * track.height / track.width))
-    ax.imshow(~track.border.cpu().numpy(), cmap="gray", vmin=-1, vmax=1.5, interpolation="nearest")
-    c = track.centerline.cpu().numpy()
-    ax.plot(np.r_[c[:, 0], c[:1, 0]], np.r_[c[:, 1], c[:1, 1]], "--", color="0.5", lw=0.6)
-    k = track.checkpoints.cpu().numpy()
-    ax.plot(k[:, 0], k[:, 1], "o", color="tab:blue", ms=3, label="checkpoints")
-    ax.plot(*track.start, "*", color="tab:green", ms=10, label="start")
-    if trajectories is not None:
-        if isinstance(trajectories, (Tensor, np.ndarray)):
-            arr = trajectories.detach().cpu().numpy() if isinstance(trajectories, Tensor) else trajectories
-            trajectories = [arr] if arr.ndim == 2 else list(arr)
-        for i, tr in enumerate(trajectories):
-            tr = tr.detach().cpu().numpy() if isinstance(tr, Tensor) else np.asarray(tr)
-            label = labels[i] if labels is not None and i < len(labels) else None
-            ax.plot(tr[:, 0], tr[:, 1], lw=1.0, label=label)
-            ax.plot(tr[-1, 0], tr[-1, 1], "x", color="k", ms=4)
-    ax.set_title(title or track.name)
-    ax.set_xlim(0, track.width)
-    ax.set_ylim(track.height, 0)
-    ax.legend(loc="upper right", fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+
+if __name__ == "__main__":  # python -m envs.car --track PATH --render out.png [--winner FILE]
+    from envs.render import main
+
+    raise SystemExit(main())

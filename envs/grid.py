@@ -24,15 +24,28 @@ Choices where the paper is silent (documented here, configurable in the config):
 
 Keys: ``observation`` (measured position, what an unfiltered agent uses), ``radar`` (radar model
 only), ``true_state`` (for evaluation and plots only, not for the policy), ``target_index`` (the
-next node), ``success``.
+next node), ``success``, ``idle_steps`` (steps since the last hit), ``episode_steps``.
+
+The env is stateless in TorchRL's sense (as its pendulum tutorial): the episode state is the four
+keys ``true_state`` ``[*B, 2]``, ``target_index`` ``[*B]``, ``idle_steps`` ``[*B, 1]`` and
+``episode_steps`` ``[*B, 1]``, registered in both the observation and the state spec; ``step(td)``
+continues from the state in ``td``, so a rollout, a collector and a checkpoint of the last
+tensordict all carry it. The env object holds only its noise generator, ``env.generator`` (a
+``torch.Generator`` seeded by ``seed=`` or :meth:`set_seed`; without either, by one draw of torch's
+global RNG, so ``torch.manual_seed`` makes an unseeded env reproducible).
+
+Any batch shape works: ``GridNavEnv()`` is one unbatched episode (TorchRL's convention),
+``batch_size=4`` or ``[4]`` four, ``[2, 3]`` six.
 
 Example::
 
     >>> from envs.grid import GridNavEnv
-    >>> env = GridNavEnv(batch_size=[4])
+    >>> env = GridNavEnv(batch_size=[4], seed=0)
     >>> td = env.rollout(10, break_when_any_done=False)
-    >>> td["next", "observation"].shape
-    torch.Size([4, 10, 2])
+    >>> td["next", "observation"].shape, td["next", "episode_steps"].shape
+    (torch.Size([4, 10, 2]), torch.Size([4, 10, 1]))
+    >>> GridNavEnv().reset()["true_state"].shape
+    torch.Size([2])
 """
 
 from __future__ import annotations
@@ -54,6 +67,7 @@ from torchpf.models import (
     LinearGaussianObservation,
     RangeBearingObservation,
     StateSpaceModel,
+    wrap_angle,
 )
 
 OBS_MODELS = ("radar", "cartesian")
@@ -114,11 +128,38 @@ def action_index(action: Tensor, num_actions: int, batch_dims: int) -> Tensor:
     return idx
 
 
+STATE_KEYS = ("true_state", "target_index", "idle_steps", "episode_steps")
+
+
+def as_batch_size(batch_size) -> torch.Size:
+    """``[]``, an int ``B`` or a sequence of positive ints -> ``torch.Size``; ValueError otherwise."""
+    if isinstance(batch_size, int) and not isinstance(batch_size, bool):
+        batch_size = [batch_size]
+    try:
+        size = torch.Size(batch_size)
+    except (TypeError, ValueError):
+        raise ValueError(f"batch_size must be [], an int or a sequence of ints, got {batch_size!r}") from None
+    if any(b <= 0 for b in size):
+        raise ValueError(f"batch_size must have positive dims, got {list(size)}")
+    return size
+
+
+def read_state(env: EnvBase, tensordict: TensorDictBase, keys) -> list[Tensor]:
+    """The episode-state entries ``keys`` of ``tensordict``; a KeyError naming the missing ones (a step
+    without a reset)."""
+    values = [tensordict.get(k, None) for k in keys]
+    if any(v is None for v in values):
+        missing = [k for k, v in zip(keys, values) if v is None]
+        raise KeyError(f"{type(env).__name__}.step: the tensordict lacks the episode state {missing}; call "
+                       "env.reset() and pass its output (with the action set) on")
+    return values
+
+
 class GridNavEnv(EnvBase):
     """Batched grid navigation (see the module docstring); every argument defaults to ``configs/grid.yaml``.
 
     Args:
-        batch_size: ``[B]`` independent episodes.
+        batch_size: the episodes' batch shape: ``[]`` (default, one episode), an int ``B``, ``[B]``, ``[B1, B2]``.
         obs_model: ``"radar"`` or ``"cartesian"``.
         obs_sigma, range_sigma, bearing_sigma, process_sigma: noise scales (> 0).
         radar_site: the radar's position.
@@ -126,11 +167,12 @@ class GridNavEnv(EnvBase):
         one_hot_actions: a ``OneHot(24)`` action spec (for ``QValueActor``) instead of ``Categorical(24)``;
             either form of action is accepted by ``step`` whatever the spec.
         config: a dict (or config name) replacing ``configs/grid.yaml``.
+        seed: seed of ``env.generator`` (``None``: one draw of torch's global RNG).
     """
 
     batch_locked = True
 
-    def __init__(self, batch_size: Sequence[int] = (1,), obs_model: str | None = None,
+    def __init__(self, batch_size: Sequence[int] | int = (), obs_model: str | None = None,
                  obs_sigma: float | None = None, process_sigma: float | None = None,
                  range_sigma: float | None = None, bearing_sigma: float | None = None,
                  radar_site=None, require_all_nodes: bool | None = None, max_steps: int | None = None,
@@ -143,14 +185,11 @@ class GridNavEnv(EnvBase):
                                require_all_nodes=require_all_nodes, max_steps=max_steps).items():
             if value is not None:
                 cfg[key] = value
-        batch_size = torch.Size(batch_size)
-        if len(batch_size) != 1 or batch_size[0] <= 0:
-            raise ValueError(f"batch_size must be [B] with B > 0, got {list(batch_size)}")
+        batch_size = as_batch_size(batch_size)
         super().__init__(batch_size=batch_size, device=device)
         self.config = cfg
         self._validate(cfg)
         self.obs_model = cfg["obs_model"]
-        self.num_envs = batch_size[0]
         dev = self.device
         f32 = torch.float32
 
@@ -178,27 +217,27 @@ class GridNavEnv(EnvBase):
         self.radar_site = torch.tensor(cfg["radar_site"], dtype=f32, device=dev)
         self._model = self.state_space_model().to(dev)
 
-        B = self.num_envs
-        self._pos = torch.zeros(B, 2, device=dev)
-        self._target = torch.zeros(B, dtype=torch.long, device=dev)
-        self._idle = torch.zeros(B, dtype=torch.long, device=dev)
-        self._steps = torch.zeros(B, dtype=torch.long, device=dev)
-        self._gen = torch.Generator(device=dev)
-        self._gen.manual_seed(int(torch.empty((), dtype=torch.int64).random_().item()) if seed is None else seed)
+        self.generator = torch.Generator(device=dev)
+        self._set_seed(seed)
 
-        pos_spec = Unbounded(shape=(B, 2), dtype=f32, device=dev)
+        shape = tuple(batch_size)
+        pos_spec = Unbounded(shape=(*shape, 2), dtype=f32, device=dev)
         obs = {"observation": pos_spec.clone(), "true_state": pos_spec.clone(),
-               "target_index": Bounded(low=0, high=self.num_nodes, shape=(B,), dtype=torch.int64, device=dev),
-               "success": Categorical(2, shape=(B, 1), dtype=torch.bool, device=dev)}
+               "target_index": Bounded(low=0, high=self.num_nodes, shape=shape, dtype=torch.int64, device=dev),
+               "idle_steps": Bounded(low=0, high=self.idle_steps, shape=(*shape, 1), dtype=torch.int64, device=dev),
+               "episode_steps": Bounded(low=0, high=self.max_steps, shape=(*shape, 1), dtype=torch.int64,
+                                        device=dev),
+               "success": Categorical(2, shape=(*shape, 1), dtype=torch.bool, device=dev)}
         if self.obs_model == "radar":
             obs["radar"] = pos_spec.clone()
-        self.observation_spec = Composite(obs, shape=(B,), device=dev)
-        self.action_spec = (OneHot(self.num_actions, shape=(B, self.num_actions), device=dev) if one_hot_actions
-                            else Categorical(self.num_actions, shape=(B,), device=dev))
-        self.reward_spec = Unbounded(shape=(B, 1), dtype=f32, device=dev)
-        done = Categorical(2, shape=(B, 1), dtype=torch.bool, device=dev)
+        self.observation_spec = Composite(obs, shape=shape, device=dev)
+        self.state_spec = Composite({k: obs[k].clone() for k in STATE_KEYS}, shape=shape, device=dev)
+        self.action_spec = (OneHot(self.num_actions, shape=(*shape, self.num_actions), device=dev)
+                            if one_hot_actions else Categorical(self.num_actions, shape=shape, device=dev))
+        self.reward_spec = Unbounded(shape=(*shape, 1), dtype=f32, device=dev)
+        done = Categorical(2, shape=(*shape, 1), dtype=torch.bool, device=dev)
         self.done_spec = Composite(done=done.clone(), terminated=done.clone(), truncated=done.clone(),
-                                   shape=(B,), device=dev)
+                                   shape=shape, device=dev)
 
     # -- configuration --------------------------------------------------------------------------
     @staticmethod
@@ -239,71 +278,69 @@ class GridNavEnv(EnvBase):
 
     # -- the env --------------------------------------------------------------------------------
     def _observe(self, pos: Tensor) -> dict[str, Tensor]:
-        """Noisy readings of the true positions ``pos [B, 2]`` (one draw from the env's generator)."""
+        """Noisy readings of the true positions ``pos [*B, 2]`` (one draw from ``self.generator``)."""
         if self.obs_model == "radar":
-            radar = self._model.observation.sample(pos, generator=self._gen)
-            radar = torch.stack([radar[:, 0], torch.remainder(radar[:, 1] + math.pi, 2 * math.pi) - math.pi], -1)
+            radar = self._model.observation.sample(pos, generator=self.generator)
+            radar = torch.stack([radar[..., 0], wrap_angle(radar[..., 1])], -1)
             return {"observation": self._model.observation.invert(radar), "radar": radar}
-        return {"observation": self._model.observation.sample(pos, generator=self._gen)}
+        return {"observation": self._model.observation.sample(pos, generator=self.generator)}
 
     def _in_square(self, pos: Tensor, node_index: Tensor) -> Tensor:
         node = self.nodes[node_index.clamp(max=self.num_nodes - 1)]
         return ((pos - node).abs() <= self.target_size / 2).all(-1)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        B, dev = self.num_envs, self.device
-        reset = None if tensordict is None else tensordict.get("_reset", None)
-        mask = torch.ones(B, dtype=torch.bool, device=dev) if reset is None else reset.reshape(B).to(dev)
-        fresh = self._model.prior.sample((B,), generator=self._gen)
-        m = mask.unsqueeze(-1)
-        self._pos = torch.where(m, fresh, self._pos)
-        zero = torch.zeros_like(self._target)
-        self._target = torch.where(mask, zero, self._target)
-        self._idle = torch.where(mask, zero, self._idle)
-        self._steps = torch.where(mask, zero, self._steps)
-        false = torch.zeros(B, 1, dtype=torch.bool, device=dev)
-        return TensorDict({**self._observe(self._pos), "true_state": self._pos.clone(),
-                           "target_index": self._target.clone(), "success": false,
+        # Every row gets a fresh episode; on a partial reset (a "_reset" mask) TorchRL's reset keeps the
+        # rows not masked from the tensordict passed in, so their state is never touched.
+        shape, dev = self.batch_size, self.device
+        pos = self._model.prior.sample(shape, generator=self.generator)
+        count = torch.zeros((*shape, 1), dtype=torch.int64, device=dev)
+        false = torch.zeros((*shape, 1), dtype=torch.bool, device=dev)
+        return TensorDict({**self._observe(pos), "true_state": pos,
+                           "target_index": torch.zeros(shape, dtype=torch.int64, device=dev),
+                           "idle_steps": count, "episode_steps": count.clone(), "success": false,
                            "done": false.clone(), "terminated": false.clone(), "truncated": false.clone()},
-                          batch_size=self.batch_size, device=dev)
+                          batch_size=shape, device=dev)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        pos, target, idle, steps = read_state(self, tensordict, STATE_KEYS)
         r = self.rewards
-        action = action_index(tensordict.get("action"), self.num_actions, 1)
-        noise = self.process_sigma * torch.randn(self._pos.shape, generator=self._gen, device=self.device)
-        pos = self._pos + self.displacements[action] + noise
-        self._steps = self._steps + 1
+        shape = self.batch_size
+        idle, steps = idle.reshape(shape), steps + 1
+        action = action_index(tensordict.get("action"), self.num_actions, len(shape))
+        noise = torch.randn(pos.shape, generator=self.generator, device=pos.device)
+        pos = pos + self.displacements[action] + self.process_sigma * noise
 
         outside = ((pos < self.lo) | (pos > self.hi)).any(-1)
         last = self.num_nodes - 1
-        final_reached = self._in_square(pos, torch.full_like(self._target, last))
+        final_reached = self._in_square(pos, torch.full_like(target, last))
         if self.require_all_nodes:
-            final_reached = final_reached & (self._target == last)
+            final_reached = final_reached & (target == last)
         final_reached = final_reached & ~outside
-        hit = self._in_square(pos, self._target) & ~outside & ~final_reached
-        new_target = torch.where(hit, self._target + 1, self._target).clamp(max=last)
-        d_next = (pos - self.nodes[new_target]).norm(dim=-1)
-        idle = torch.where(hit, torch.zeros_like(self._idle), self._idle + 1)
+        hit = self._in_square(pos, target) & ~outside & ~final_reached
+        new_target = torch.where(hit, target + 1, target).clamp(max=last)
+        idle = torch.where(hit, torch.zeros_like(idle), idle + 1)
         idle_penalty = (idle >= self.idle_steps) & ~outside & ~final_reached
         idle = torch.where(idle_penalty, torch.zeros_like(idle), idle)
-        d_final = (pos - self.nodes[last]).norm(dim=-1)
 
-        reward = torch.zeros_like(d_next)
-        reward = torch.where(hit, r["hit_numerator"] / (d_next + r["hit_offset"]), reward)
-        reward = torch.where(idle_penalty, r["idle_factor"] * d_final, reward)
-        reward = torch.where(final_reached, torch.full_like(reward, r["final"]), reward)
-        reward = torch.where(outside, torch.full_like(reward, r["out_of_domain"]), reward)
+        to_next, to_final = pos - self.nodes[new_target], pos - self.nodes[last]
+        reward = torch.zeros_like(pos[..., 0])
+        reward = torch.where(hit, r["hit_numerator"] / (torch.hypot(to_next[..., 0], to_next[..., 1])
+                                                        + r["hit_offset"]), reward)
+        reward = torch.where(idle_penalty, r["idle_factor"] * torch.hypot(to_final[..., 0], to_final[..., 1]),
+                             reward)
+        reward = torch.where(final_reached, r["final"], reward)
+        reward = torch.where(outside, r["out_of_domain"], reward)
 
-        terminated = outside | final_reached
-        truncated = (self._steps >= self.max_steps) & ~terminated
-        self._pos, self._target, self._idle = pos, new_target, idle
-        return TensorDict({**self._observe(pos), "true_state": pos.clone(), "target_index": new_target.clone(),
-                           "success": final_reached.unsqueeze(-1),
-                           "reward": reward.unsqueeze(-1), "done": (terminated | truncated).unsqueeze(-1),
-                           "terminated": terminated.unsqueeze(-1), "truncated": truncated.unsqueeze(-1)},
-                          batch_size=self.batch_size, device=self.device)
+        terminated = (outside | final_reached).unsqueeze(-1)
+        truncated = (steps >= self.max_steps) & ~terminated
+        return TensorDict({**self._observe(pos), "true_state": pos, "target_index": new_target,
+                           "idle_steps": idle.unsqueeze(-1), "episode_steps": steps,
+                           "success": final_reached.unsqueeze(-1), "reward": reward.unsqueeze(-1),
+                           "done": terminated | truncated, "terminated": terminated, "truncated": truncated},
+                          batch_size=shape, device=self.device)
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
             seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self._gen.manual_seed(int(seed))
+        self.generator.manual_seed(int(seed))

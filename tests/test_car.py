@@ -1,18 +1,33 @@
-"""Tests of envs.car: physics, radars, checkpoints, partial resets, specs, and the radar/pose filters."""
+"""Tests of envs.car: physics, radars, checkpoints, partial resets, specs in any batch shape, state in the
+tensordict, and the radar/pose filters (particle and per-radar Kalman)."""
 
 from __future__ import annotations
 
+import doctest
 import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from envs.car import FASTER, LEFT, RIGHT, SLOWER, CarEnv, CenteringPolicy, centering_policy, plot_track
+import envs.car
+from envs.car import (
+    FASTER,
+    LEFT,
+    RIGHT,
+    SLOWER,
+    STATE_KEYS,
+    CarEnv,
+    CenteringPolicy,
+    LocalWallDynamics,
+    centering_policy,
+    plot_track,
+)
 from envs.tracks import Track
 from tests.test_tracks import box_track
-from torchpf import ParticleFilter
+from torchpf import KalmanFilter, KalmanFilterTransform, ParticleFilter
 from torchpf.transforms import ParticleFilterTransform
 
 
@@ -32,6 +47,47 @@ def test_specs_default_track():
     td = env.reset()
     assert td["observation"].shape == (3, 5) and td["observation"].dtype == torch.float32
     assert td["pose"][0].tolist() == [830.0, 920.0, 0.0, 20.0]
+
+
+@pytest.mark.parametrize("batch, shape", [([], ()), (4, (4,)), ([2, 3], (2, 3))])
+def test_any_batch_size(batch, shape):
+    env = CarEnv(batch_size=batch, angle_noise=5.0, distance_noise=10.0, seed=0)
+    assert env.batch_size == shape and env.observation_spec["observation"].shape == (*shape, 5)
+    assert set(env.state_spec.keys()) == set(STATE_KEYS)
+    check_env_specs(env)
+    check_env_specs(env, break_when_any_done="both")
+    td = env.rollout(30, policy=CenteringPolicy(), break_when_any_done=False)
+    assert td["next", "pose"].shape == (*shape, 30, 4) and td["next", "episode_steps"][..., -1, 0].eq(30).all()
+    assert CarEnv().batch_size == ()  # unbatched by default, as TorchRL's envs
+
+
+def test_step_continues_from_the_state_in_the_tensordict():
+    env = CarEnv(batch_size=[2], angle_noise=5.0, distance_noise=10.0, seed=1)
+    td = env.rollout(40, policy=CenteringPolicy(), break_when_any_done=False)[..., -1]["next"].clone()
+    td["action"] = torch.tensor([LEFT, FASTER])
+    gen = env.generator.get_state()
+    first = env.step(td.clone())["next"]
+    env.rollout(5)  # the env object moves on; the state in td does not
+    env.generator.set_state(gen)
+    again = env.step(td.clone())["next"]
+    for key in (*STATE_KEYS, "observation", "reward", "laps"):
+        assert torch.equal(first[key], again[key]), key
+    assert torch.equal(first["episode_steps"], td["episode_steps"] + 1)
+    # the step moved the cars from the pose in td: turn (car 0 left), speed up (car 1), then move
+    x, y, h, v = td["pose"].unbind(-1)
+    h = torch.deg2rad(h) + torch.tensor([env.turn, 0.0])
+    v = (v + torch.tensor([0.0, env.speed_step])).clamp(env.min_speed, env.max_speed)
+    torch.testing.assert_close(first["pose"][:, :2], torch.stack([x + v * h.cos(), y - v * h.sin()], -1))
+    torch.testing.assert_close(first["pose"][:, 3], v)
+    with pytest.raises(KeyError, match="episode state"):
+        env.step(TensorDict({"action": torch.zeros(2, dtype=torch.long)}, batch_size=[2]))
+
+
+def test_public_generator_and_seed():
+    a, b = CarEnv(batch_size=[2], distance_noise=10.0, seed=4), CarEnv(batch_size=[2], distance_noise=10.0)
+    assert isinstance(a.generator, torch.Generator)
+    b.set_seed(4)
+    assert torch.equal(a.reset()["observation"], b.reset()["observation"])
 
 
 def test_straight_into_wall_crashes_on_the_right_step():
@@ -126,7 +182,9 @@ def test_seeded_rollouts_are_deterministic():
 
 def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="batch_size"):
-        CarEnv(batch_size=[2, 3])
+        CarEnv(batch_size=[2, 0])
+    with pytest.raises(ValueError, match="batch_size"):
+        CarEnv(batch_size="x")
     with pytest.raises(ValueError, match="angle_noise"):
         CarEnv(batch_size=[1], angle_noise=-1)
     with pytest.raises(ValueError, match="distance_noise"):
@@ -182,6 +240,73 @@ def test_transform_on_car_env_lowers_rmse():
     est = (nxt["observation"] - nxt["true_radar"]).pow(2).mean().sqrt()
     assert est < raw
     assert nxt["pf", "ess"].shape == (8, 80, 5)
+
+
+def _rmse(td, key):
+    return (td["next", key] - td["next", "true_radar"]).pow(2).mean().sqrt().item()
+
+
+def test_kalman_transform_on_car_is_the_per_radar_baseline():
+    # measured (16 cars, 100 steps, seeds 0-2, centring driver), RMSE px raw / per-radar PF(30) / per-radar KF:
+    # 0 deg 25 px: 25.0 / 21.6 / 18.2; 10 deg 25 px: 50.4 / 38.3 / 37.0; 20 deg 50 px: 79.8 / 59.4 / 62.4
+    res = {}
+    for kind in ("pf", "kf"):
+        t = ParticleFilterTransform(seed=0) if kind == "pf" else KalmanFilterTransform()
+        env = TransformedEnv(CarEnv(batch_size=[8], angle_noise=10.0, distance_noise=25.0, seed=0), t)
+        check_env_specs(env)
+        td = env.rollout(80, policy=CenteringPolicy(), break_when_any_done=False)
+        res[kind], res["raw"] = _rmse(td, "observation"), _rmse(td, "measurement")
+    assert td["next", "kf", "log_evidence"].shape == (8, 80, 5) and td["next", "kf", "_mean"].shape == (8, 80, 5, 1)
+    assert torch.isfinite(td["next", "observation"]).all() and td["next", "kf", "collapses"].sum() == 0
+    assert res["kf"] < 0.85 * res["raw"] and res["pf"] < 0.85 * res["raw"], res
+    assert abs(res["kf"] - res["pf"]) < 0.15 * res["raw"], res  # the same prediction, two filters
+
+
+def test_kalman_transform_refuses_the_pose_model_in_one_line():
+    model = CarEnv(batch_size=[2]).state_space_model("pose")
+    with pytest.raises(ValueError, match="cannot run PoseFilterModel") as err:
+        KalmanFilterTransform(model)
+    assert "\n" not in str(err.value)
+
+
+def test_car_kalman_filter_starts_from_the_particle_filters_prior():
+    # the per-radar prior is N(first reading, sigma^2); one update with that reading halves the variance
+    model = CarEnv(batch_size=[3], distance_noise=25.0).state_space_model()
+    z = 300.0 * torch.rand(3, 5, 1, generator=torch.Generator().manual_seed(0))
+    state = KalmanFilter(model).init((3, 5), observation=z)
+    sigma2 = float(model.observation.scale()) ** 2
+    torch.testing.assert_close(state.mean, z)
+    torch.testing.assert_close(state.cov[..., 0, 0], torch.full((3, 5), sigma2 / 2))
+    pf = ParticleFilter(model, num_particles=20_000)
+    cloud = pf.init((3, 5), observation=z, generator=torch.Generator().manual_seed(1))
+    assert (pf.covariance(cloud)[..., 0, 0] / (sigma2 / 2) - 1).abs().max() < 0.1
+
+
+def test_local_wall_jacobian_is_the_slope_of_the_prediction():
+    env = CarEnv(batch_size=[6], distance_noise=10.0, seed=0)
+    dyn = env.state_space_model().dynamics
+    assert isinstance(dyn, LocalWallDynamics)
+    g = torch.Generator().manual_seed(0)
+    mean = (40.0 + 200.0 * torch.rand(6, 5, 1, generator=g, dtype=torch.float64))
+    control = torch.stack([torch.tensor([0.17, -0.17, 0.0, 0.17, 0.0, -0.17]), torch.full((6,), 20.0)], -1)
+    control = control.double().unsqueeze(-2).expand(6, 5, 2)
+    jac = dyn.jacobian(mean, control)
+    assert jac.shape == (6, 5, 1, 1)
+    # the walls come from the means; move each reading alone by +-h with the walls held fixed
+    _, slope = dyn._intersect(mean, control, slope=True)
+    h = 1e-3
+    bump = torch.zeros(6, 5, 3, dtype=torch.float64)
+    bump[..., 1], bump[..., 2] = h, -h
+    # particles [6, 5, 3]: the mean (fixes the walls: the particles average to it) and two bumped copies
+    s, _ = dyn._intersect(mean + bump, control)
+    fd = (s[..., 1] - s[..., 2]) / (2 * h)
+    torch.testing.assert_close(slope.squeeze(-1), fd, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(jac[..., 0, 0], slope.squeeze(-1))
+    assert (jac != 0).any() and dyn.covariance(control).shape == (6, 5, 1, 1)
+
+
+def test_docstring_examples():
+    assert doctest.testmod(envs.car, raise_on_error=False).failed == 0
 
 
 def test_plot_track(tmp_path):

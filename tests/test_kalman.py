@@ -1,4 +1,4 @@
-"""The Kalman filter reference and the EKF on the radar model (torchpf.kalman; issue 2)."""
+"""The Kalman filter reference and the EKF on the radar model (torchpf.kalman)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,14 @@ import torch
 from conftest import simulate_radar_track
 
 from torchpf import KalmanFilter
-from torchpf.models import GaussianPrior, LinearGaussianDynamics, RangeBearingObservation, StateSpaceModel
+from torchpf.kalman import check_model
+from torchpf.models import (
+    AdditiveGaussianDynamics,
+    GaussianPrior,
+    LinearGaussianDynamics,
+    RangeBearingObservation,
+    StateSpaceModel,
+)
 
 
 def _gen(seed):
@@ -94,3 +101,21 @@ def test_ekf_handles_bearings_across_pi():
         zs.append(model.observation.sample(x, generator=g))
     means, _ = KalmanFilter(model).run(torch.stack(zs))
     assert float(((means - torch.stack(xs)) ** 2).sum(-1).mean().sqrt()) < 0.2
+
+
+def test_a_model_without_a_gaussian_form_is_refused_in_one_line():
+    model = StateSpaceModel(GaussianPrior(torch.zeros(2), 1.0),
+                            AdditiveGaussianDynamics(lambda s, u: s.sin(), 2, 0.1),  # no jacobian
+                            RangeBearingObservation(0.07, 0.05))
+    with pytest.raises(ValueError, match=r"lacks dynamics\.jacobian\(\)"):
+        KalmanFilter(model)
+    check_model(StateSpaceModel(GaussianPrior(torch.zeros(2), 1.0), LinearGaussianDynamics(2, 0.1),
+                                RangeBearingObservation(0.07, 0.05)))  # the EKF's model passes
+
+
+def test_prior_moments_start_the_filter(random_walk):
+    model = random_walk()
+    mean, cov = model.prior.moments((3, 2))
+    assert mean.shape == (3, 2, 2) and cov.shape == (3, 2, 2, 2)
+    state = KalmanFilter(model).init((3, 2))
+    assert torch.equal(state.mean, mean) and torch.equal(state.cov, cov)

@@ -1,7 +1,11 @@
-"""ParticleFilterTransform / KalmanFilterTransform on the grid env: specs, partial resets, collectors,
-replay buffers, batched envs, and that filtering really lowers the estimation error."""
+"""ParticleFilterTransform / KalmanFilterTransform: specs on every env and batch shape, keys, partial
+resets, collectors and evaluation rollouts, replay buffers, batched envs, state_dict, clone, seeding,
+and that filtering really lowers the estimation error."""
 
+import doctest
 import functools
+import io
+import warnings
 
 import pytest
 import torch
@@ -9,8 +13,10 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import (
+    CatTensors,
     Compose,
     InitTracker,
+    ObservationNorm,
     ParallelEnv,
     PendulumEnv,
     RewardSum,
@@ -20,9 +26,12 @@ from torchrl.envs import (
 )
 from torchrl.envs.utils import check_env_specs
 
-from envs.grid import GridNavEnv
+import torchpf.transforms
+from envs.car import CarEnv
+from envs.grid import STATE_KEYS, GridNavEnv
 from torchpf import KalmanFilterTransform, ParticleFilterTransform
 from torchpf.models import GaussianPrior, LinearGaussianDynamics, LinearGaussianObservation, StateSpaceModel
+from torchpf.transforms import seed_filters
 
 
 def make(kind, batch=4, obs_model="radar", num_particles=64, seed=0, **env_kw):
@@ -45,25 +54,112 @@ def rmse(td, key="observation"):
     return ((td["next", key] - td["next", "true_state"]) ** 2).sum(-1).mean().sqrt().item()
 
 
-@pytest.mark.parametrize("kind", ["pf", "kf"])
-@pytest.mark.parametrize("obs_model", ["radar", "cartesian"])
-@pytest.mark.parametrize("batch", [1, 7])
-def test_check_env_specs(kind, obs_model, batch):
-    env = make(kind, batch=batch, obs_model=obs_model)
+BASES = {
+    "grid-radar": functools.partial(GridNavEnv, seed=0),
+    "grid-cartesian": functools.partial(GridNavEnv, obs_model="cartesian", seed=0),
+    "car": functools.partial(CarEnv, angle_noise=5.0, distance_noise=10.0, seed=0),
+}
+FILTERS = {
+    "none": lambda: None,
+    "pf": lambda: ParticleFilterTransform(num_particles=16, seed=0),
+    "kf": KalmanFilterTransform,
+}
+
+
+def with_filter(base, kind):
+    t = FILTERS[kind]()
+    return base if t is None else TransformedEnv(base, t)
+
+
+@pytest.mark.parametrize("kind", list(FILTERS))
+@pytest.mark.parametrize("name", list(BASES))
+@pytest.mark.parametrize("batch", [[], [4], [2, 3]])
+def test_check_env_specs_every_env_filter_and_batch_shape(name, kind, batch):
+    env = with_filter(BASES[name](batch_size=batch), kind)
     check_env_specs(env)
     check_env_specs(env, break_when_any_done="both")
+    if kind != "none":
+        td = env.rollout(5, break_when_any_done=False)
+        diag = (*batch, 5, 5 if name == "car" else 1)  # per-env scalars [*B, 1]; per radar [*B, 5]
+        assert td["next", kind, "log_evidence"].shape == diag and td["next", kind, "collapses"].shape == diag
+        if kind == "pf":
+            assert td["next", "pf", "ess"].shape == diag
+
+
+def test_check_env_specs_car_pose_filter():
+    base = CarEnv(batch_size=[2], angle_noise=5.0, distance_noise=10.0, seed=0)
+    env = TransformedEnv(base, ParticleFilterTransform(base.state_space_model("pose"), num_particles=32, seed=0))
+    check_env_specs(env)
+    assert env.rollout(3)["next", "pf", "ess"].shape == (2, 3, 1)
+
+
+@pytest.mark.parametrize("kind", list(FILTERS))
+@pytest.mark.parametrize("name", list(BASES))
+def test_check_env_specs_under_serial_env(name, kind):
+    sub = [3] if name == "grid-radar" else []  # batched and unbatched sub-envs
+    env = with_filter(SerialEnv(2, functools.partial(BASES[name], batch_size=sub)), kind)
+    try:
+        check_env_specs(env)
+        assert env.rollout(4, break_when_any_done=False).shape == (2, *sub, 4)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("name, kind, sub", [("grid-radar", "pf", [2]), ("car", "kf", [])])
+def test_check_env_specs_under_parallel_env(name, kind, sub):
+    base = ParallelEnv(2, functools.partial(BASES[name], batch_size=sub), mp_start_method="fork")
+    env = with_filter(base, kind)
+    try:
+        check_env_specs(env)
+        td = env.rollout(6, break_when_any_done=False)
+        assert td.shape == (2, *sub, 6) and torch.isfinite(td["next", "observation"]).all()
+    finally:
+        env.close()
 
 
 def test_keys_and_measurement_moved():
     env = make("pf", obs_model="cartesian")
     td = env.reset()
     assert td["pf", "_particles"].shape == (4, 64, 2) and td["pf", "_log_weights"].shape == (4, 64)
-    assert td["pf", "ess"].shape == (4,) and td["pf", "collapses"].dtype == torch.int64
+    assert td["pf", "ess"].shape == (4, 1) and td["pf", "collapses"].dtype == torch.int64
+    assert td["pf", "log_evidence"].shape == (4, 1) and td["pf", "collapses"].shape == (4, 1)
     # cartesian: the raw z moved to "measurement"; "observation" is now the weighted mean
     w = td["pf", "_log_weights"].exp()
     est = (w.unsqueeze(-1) * td["pf", "_particles"]).sum(-2) / w.sum(-1, keepdim=True)
     torch.testing.assert_close(td["observation"], est)
     assert not torch.equal(td["observation"], td["measurement"])
+
+
+def test_diagnostics_concatenate_with_the_observation():
+    # [*B, 1] like reward and done: CatTensors of the estimate and the ESS is a [*B, 3] vector
+    env = TransformedEnv(GridNavEnv(batch_size=[2, 3], seed=0),
+                         Compose(ParticleFilterTransform(num_particles=32, seed=0),
+                                 CatTensors(["observation", ("pf", "ess")], "obs_ess", del_keys=False)))
+    check_env_specs(env)
+    td = env.rollout(4, break_when_any_done=False)
+    assert td["next", "obs_ess"].shape == (2, 3, 4, 3)
+    assert torch.equal(td["next", "obs_ess"][..., 2:], td["next", "pf", "ess"])
+
+
+def test_keys_and_repr():
+    pf = ParticleFilterTransform(num_particles=64, seed=3)
+    assert pf.in_keys == [] and pf.out_keys == ["observation"]  # no env yet: the measured key is not known
+    env = TransformedEnv(GridNavEnv(batch_size=[2]), Compose(pf, StepCounter()))
+    assert pf.in_keys == ["radar"] and pf.out_keys == ["observation"]
+    assert repr(pf) == ("ParticleFilterTransform(in_keys=['radar'], out_keys=['observation'], num_particles=64, "
+                        "resampling='systematic', ess_threshold=0.5, measurement_key='measurement', prefix='pf', "
+                        "seed=3)")
+    kf = KalmanFilterTransform(measurement_key="raw")
+    kenv = TransformedEnv(GridNavEnv(obs_model="cartesian"), kf)  # noqa: F841 (a transform's parent is a weakref)
+    assert kf.in_keys == ["observation"] and kf.out_keys == ["observation"] and "measurement_key='raw'" in repr(kf)
+    car_env = TransformedEnv(CarEnv(), ParticleFilterTransform())
+    car = car_env.transform
+    assert car.in_keys == ["observation"] and car.num_particles == 30 and "num_particles=30" in repr(car)
+    assert "ParticleFilterTransform(in_keys=['radar']" in repr(env)
+
+
+def test_docstring_examples():
+    assert doctest.testmod(torchpf.transforms, raise_on_error=False).failed == 0
 
 
 def test_partial_resets_fresh_cloud_others_carry_over():
@@ -129,16 +225,6 @@ def test_serial_env_and_compose_with_torchrl_transforms():
     assert td.shape == (2, 3, 30) and td["next", "pf", "_particles"].shape == (2, 3, 30, 16, 2)
     assert torch.isfinite(td["next", "observation"]).all()
     env.close()
-
-
-def test_parallel_env():
-    base = ParallelEnv(2, functools.partial(GridNavEnv, batch_size=[2], obs_model="cartesian"), mp_start_method="fork")
-    env = TransformedEnv(base, KalmanFilterTransform())
-    try:
-        check_env_specs(env)
-        assert env.rollout(10, break_when_any_done=False).shape == (2, 2, 10)
-    finally:
-        env.close()
 
 
 def test_filtering_lowers_error_cartesian_pf_matches_kalman():
@@ -248,3 +334,143 @@ def test_step_and_maybe_reset_draws_only_the_reset_rows():
             assert (nxt["pf", "_particles"][done].mean(-2) - torch.tensor([2.8, 2.8])).norm(dim=-1).max() < 0.3
         td = nxt
     assert resets > 3
+
+
+# -- state_dict, clone, seeding ------------------------------------------------------------------------
+def _fixed_policy(td):
+    return td.set("action", (td["episode_steps"].squeeze(-1) * 7 + 3) % 24)
+
+
+def test_state_dict_round_trips_into_a_fresh_transform_and_resumes_bit_for_bit():
+    env = TransformedEnv(GridNavEnv(batch_size=[3], seed=2), ParticleFilterTransform(num_particles=32, seed=5))
+    td = env.rollout(10, _fixed_policy, break_when_any_done=False)[..., -1]["next"].clone()
+    # a checkpoint: the carried tensordict (env and filter state), the env's and the filter's generators
+    buffer = io.BytesIO()
+    torch.save({"td": td.to_dict(), "env_rng": env.base_env.generator.get_state(),
+                "transform": env.transform.state_dict()}, buffer)
+    assert list(env.transform.state_dict()) == ["_extra_state"]  # the env's model is not the transform's state
+    expected = env.rollout(10, _fixed_policy, tensordict=td.clone(), auto_reset=False, break_when_any_done=False)
+
+    buffer.seek(0)
+    ckpt = torch.load(buffer, weights_only=True)
+    fresh = ParticleFilterTransform(num_particles=32, seed=0)  # never used, other seed
+    fresh.load_state_dict(ckpt["transform"])
+    env2 = TransformedEnv(GridNavEnv(batch_size=[3]), fresh)
+    env2.base_env.generator.set_state(ckpt["env_rng"])
+    resumed = env2.rollout(10, _fixed_policy, tensordict=TensorDict(ckpt["td"], batch_size=[3]), auto_reset=False,
+                           break_when_any_done=False)
+    for key in ("observation", "true_state", ("pf", "_particles"), ("pf", "log_evidence")):
+        assert torch.equal(resumed["next", key], expected["next", key]), key
+
+
+def test_state_dict_of_an_explicit_model_holds_its_parameters_once():
+    model = StateSpaceModel(GaussianPrior([2.8, 2.8], 0.07), LinearGaussianDynamics(2, 0.07),
+                            LinearGaussianObservation(2, 0.3, learnable=True))
+    t = ParticleFilterTransform(model, 32, seed=1)
+    TransformedEnv(GridNavEnv(batch_size=[2], obs_model="cartesian"), t).rollout(3)
+    keys = list(t.state_dict())
+    assert sorted(keys) == sorted(["model.prior.mean", "model.prior.scale.log", "model.dynamics.transition",
+                                   "model.dynamics.control_matrix", "model.dynamics.scale.log",
+                                   "model.observation.matrix", "model.observation.scale.log", "_extra_state"])
+    with torch.no_grad():
+        model.observation.scale.log.fill_(-1.0)  # "fitted"
+    fresh = ParticleFilterTransform(StateSpaceModel(GaussianPrior([2.8, 2.8], 0.07), LinearGaussianDynamics(2, 0.07),
+                                                    LinearGaussianObservation(2, 0.3, learnable=True)), 32)
+    fresh.load_state_dict(t.state_dict())
+    assert fresh.model.observation.scale.log.item() == -1.0 and fresh.generator is not None
+
+
+def test_clone_takes_its_model_from_its_new_parent():
+    used = TransformedEnv(GridNavEnv(batch_size=[4], seed=0), ParticleFilterTransform(num_particles=64, seed=1))
+    used.rollout(5)
+    assert used.transform.model.observation_key == "radar"
+    assert used.transform.clone().in_keys == []  # detached: no parent, so no model of the first env either
+    # onto a Cartesian env with other noise: the clone filters with that env's model, like a fresh transform
+    runs = []
+    for t in (used.transform.clone(), ParticleFilterTransform(num_particles=64, seed=1)):
+        env = TransformedEnv(GridNavEnv(batch_size=[4], obs_model="cartesian", obs_sigma=0.5, seed=3), t)
+        check_env_specs(env)
+        assert t.in_keys == ["observation"] and float(t.model.observation.scale()) == pytest.approx(0.5)
+        t.set_seed(1)  # the clone carries the used generator's state: restart both from one seed
+        runs.append(env.rollout(20, _fixed_policy, break_when_any_done=False))
+    assert torch.equal(runs[0]["next", "observation"], runs[1]["next", "observation"])
+    # TorchRL's own re-wrapping clones the transforms: the filter still works there
+    wrapped = TransformedEnv(TransformedEnv(GridNavEnv(batch_size=[2], obs_model="cartesian"),
+                                            ParticleFilterTransform(num_particles=16)), StepCounter())
+    check_env_specs(wrapped)
+
+
+def test_default_seed_follows_torch_global_rng_and_seed_filters_reaches_a_compose():
+    def run(seed=None):
+        env = TransformedEnv(GridNavEnv(batch_size=[3]), Compose(ParticleFilterTransform(num_particles=32),
+                                                                 StepCounter(), RewardSum()))
+        assert env.transform[0].generator is None  # torch's global RNG
+        torch.manual_seed(0)
+        env.set_seed(0)
+        if seed is not None:
+            seed_filters(env, seed)
+            assert isinstance(env.transform[0].generator, torch.Generator)
+        return env.rollout(15, _fixed_policy, break_when_any_done=False)["next", "observation"]
+
+    assert torch.equal(run(), run())
+    assert torch.equal(run(7), run(7)) and not torch.equal(run(7), run(8))
+    t = ParticleFilterTransform(seed=3)
+    t.set_seed(None)
+    assert t.generator is None
+
+
+# -- collectors and evaluation rollouts ----------------------------------------------------------------
+def test_evaluation_rollout_between_batches_leaves_the_collector_consistent():
+    # an evaluation rollout on the collector's own env (as TorchRL's PPO tutorial does) resets and steps
+    # it; the collector's next batch must continue its own episodes and filters exactly
+    env = TransformedEnv(GridNavEnv(batch_size=[8], seed=0), ParticleFilterTransform(num_particles=64, seed=0))
+    collector = Collector(env, None, frames_per_batch=8 * 20, total_frames=8 * 80,
+                          auto_register_policy_transforms=False)
+    previous, errors = None, []
+    for data in collector:
+        if previous is not None:
+            last, first = previous[:, -1], data[:, 0]
+            going = ~last["next", "done"].squeeze(-1)
+            assert going.any()
+            for key in (*STATE_KEYS, "observation", ("pf", "log_evidence")):
+                assert torch.equal(first[key][going], last["next", key][going]), key
+            errors.append((data["next", "observation"] - data["next", "true_state"]).norm(dim=-1)[:, :5].mean())
+            assert int((data["next", "pf", "collapses"] - data["pf", "collapses"]).sum()) == 0
+        previous = data
+        with torch.no_grad():
+            env.rollout(30, break_when_any_done=False)  # the evaluation rollout
+    collector.shutdown()
+    assert max(errors) < 0.3, errors  # the usual filter error (~0.15), not a mismatched cloud's
+
+
+# -- bad keys and key clashes ----------------------------------------------------------------------------
+def test_a_missing_key_is_a_value_error_naming_it():
+    for call in (lambda e: e.reset(), lambda e: e.observation_spec, check_env_specs):
+        env = TransformedEnv(GridNavEnv(batch_size=[2]), ParticleFilterTransform(out_key="nope"))
+        with pytest.raises(ValueError, match="out_key 'nope' is not in the env's"):
+            call(env)
+    radar_model = GridNavEnv().state_space_model()  # reads "radar", which a Cartesian env does not emit
+    env = TransformedEnv(GridNavEnv(batch_size=[2], obs_model="cartesian"), KalmanFilterTransform(radar_model))
+    with pytest.raises(ValueError, match="observation_key 'radar' is not in"):
+        env.reset()
+    with pytest.raises(ValueError, match="out_key must be a tensordict key"):
+        ParticleFilterTransform(out_key=3)
+    with pytest.raises(ValueError, match="prefix"):
+        ParticleFilterTransform(prefix="_pf")
+
+
+def test_a_normaliser_before_the_filter_on_its_keys_warns_and_after_it_does_not():
+    def build(*transforms):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            env = TransformedEnv(GridNavEnv(batch_size=[2], obs_model="cartesian"), Compose(*transforms))
+            env.rollout(3)
+        return [str(w.message) for w in caught if "precedes" in str(w.message)]
+
+    def norm(key):
+        return ObservationNorm(loc=0.0, scale=2.0, in_keys=[key])
+
+    before = build(norm("observation"), ParticleFilterTransform(num_particles=16))
+    assert len(before) >= 1 and "ObservationNorm precedes ParticleFilterTransform on ['observation']" in before[0]
+    assert build(ParticleFilterTransform(num_particles=16), norm("observation")) == []
+    assert build(norm("true_state"), KalmanFilterTransform()) == []

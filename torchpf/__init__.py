@@ -4,7 +4,8 @@
 * :mod:`torchpf.resampling` - systematic, stratified, multinomial, residual; ESS.
 * :class:`ParticleFilter` - the batched bootstrap filter; :class:`KalmanFilter` - the exact reference.
 * :func:`fit_noise` - fit noise scales by gradient ascent on the log-evidence.
-* :class:`ParticleFilterTransform`, :class:`KalmanFilterTransform` - TorchRL transforms.
+* :class:`ParticleFilterTransform`, :class:`KalmanFilterTransform` - TorchRL transforms;
+  :func:`seed_filters` seeds every filter inside an env.
 """
 
 from torchpf import models, resampling
@@ -12,7 +13,7 @@ from torchpf.filter import FilterState, ParticleFilter
 from torchpf.fit import fit_noise
 from torchpf.kalman import KalmanFilter, KalmanState
 from torchpf.resampling import effective_sample_size
-from torchpf.transforms import KalmanFilterTransform, ParticleFilterTransform
+from torchpf.transforms import KalmanFilterTransform, ParticleFilterTransform, seed_filters
 
 __all__ = [
     "FilterState",
@@ -25,4 +26,5 @@ __all__ = [
     "fit_noise",
     "models",
     "resampling",
+    "seed_filters",
 ]

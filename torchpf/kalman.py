@@ -5,8 +5,10 @@ Same calling convention as :class:`torchpf.ParticleFilter` (``init``/``step``/``
 ``estimate``/``run``), batched over any leading shape, differentiable end to end (so its exact
 log-evidence gradient is the oracle the particle filter's gradient is tested against).
 
-The model must give ``dynamics.jacobian`` and ``observation.jacobian`` (exact for the linear
-classes of :mod:`torchpf.models`); ``observation.residual`` wraps angle innovations.
+The model must give ``prior.moments``, ``dynamics.jacobian``/``dynamics.covariance(control)`` and
+``observation.jacobian`` (exact for the linear classes of :mod:`torchpf.models`);
+``observation.residual`` wraps angle innovations. :func:`check_model` says, in one line, what a
+model lacks.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
+
+from torchpf.models import AdditiveGaussianDynamics, GaussianObservation
 
 
 class KalmanState(NamedTuple):
@@ -29,21 +33,41 @@ class KalmanState(NamedTuple):
     collapses: Tensor
 
 
+_STUBS = (AdditiveGaussianDynamics.jacobian, GaussianObservation.jacobian)  # raise NotImplementedError
+
+
+def _implements(obj, name: str) -> bool:
+    method = getattr(type(obj), name, None)
+    return callable(method) and method not in _STUBS
+
+
+def check_model(model: nn.Module) -> None:
+    """Raise ``ValueError`` (one line) when ``model`` lacks what the (extended) Kalman filter needs."""
+    missing = [f"{part}.{name}()" for part, name in (("prior", "moments"), ("dynamics", "jacobian"),
+                                                     ("dynamics", "covariance"), ("observation", "jacobian"),
+                                                     ("observation", "covariance"))
+               if not _implements(getattr(model, part, None), name)]
+    if missing:
+        raise ValueError(f"the Kalman filter cannot run {type(model).__name__}: it lacks {', '.join(missing)} "
+                         "(a Gaussian prior and differentiable dynamics and sensor); use the particle filter")
+
+
 class KalmanFilter(nn.Module):
-    """Kalman filter (EKF where the observation is nonlinear) for a :class:`StateSpaceModel`."""
+    """Kalman filter (EKF where the observation is nonlinear) for a :class:`StateSpaceModel`.
+
+    Raises ``ValueError`` at construction when the model cannot be Kalman-filtered (see :func:`check_model`).
+    """
 
     def __init__(self, model: nn.Module):
         super().__init__()
+        check_model(model)
         self.model = model
 
     def init(self, batch_shape: Sequence[int] = (), observation: Tensor | None = None,
              generator: torch.Generator | None = None) -> KalmanState:
         """The prior of ``batch_shape`` rows, updated with ``observation`` if one is given."""
-        prior = self.model.prior
         batch_shape = torch.Size(batch_shape)
-        d = prior.mean.shape[-1]
-        mean = prior.mean.expand(*batch_shape, d).clone()
-        cov = prior.covariance().to(mean).expand(*batch_shape, d, d).clone()
+        mean, cov = self.model.prior.moments(batch_shape, observation=observation)
         state = KalmanState(mean, cov, mean.new_zeros(batch_shape),
                             torch.zeros(batch_shape, dtype=torch.long, device=mean.device))
         return state if observation is None else self.update(state, observation)
@@ -66,7 +90,7 @@ class KalmanFilter(nn.Module):
         dyn = self.model.dynamics
         jac = dyn.jacobian(state.mean, control)
         mean = dyn.mean(state.mean, control)
-        cov = jac @ state.cov @ jac.mT + dyn.covariance().to(mean)
+        cov = jac @ state.cov @ jac.mT + dyn.covariance(control).to(mean)
         return state._replace(mean=mean, cov=cov)
 
     def update(self, state: KalmanState, observation: Tensor) -> KalmanState:

@@ -131,6 +131,13 @@ class GaussianPrior(nn.Module):
     def covariance(self) -> Tensor:
         return torch.diag_embed(self.scale().expand(self.state_dim) ** 2)
 
+    def moments(self, batch_shape: Sequence[int], observation: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Mean ``[*batch_shape, D]`` and covariance ``[*batch_shape, D, D]`` (what the Kalman filter starts
+        from; ``observation`` is ignored by this prior)."""
+        d = self.state_dim
+        return (self.mean.expand(*batch_shape, d).clone(),
+                self.covariance().to(self.mean).expand(*batch_shape, d, d).clone())
+
 
 # ----------------------------------------------------------------------------------------------
 # Dynamics
@@ -159,7 +166,9 @@ class AdditiveGaussianDynamics(nn.Module):
         # One fused pass; the noise follows the particles' memory layout (see particle_layout).
         return torch.addcmul(mean, self.scale().to(mean.dtype), randn_like_layout(mean, generator))
 
-    def covariance(self) -> Tensor:
+    def covariance(self, control: Tensor | None = None) -> Tensor:
+        """The process noise covariance ``[D, D]`` (dynamics whose noise depends on the control may
+        return ``[*B, D, D]``)."""
         return torch.diag_embed(self.scale().expand(self.state_dim) ** 2)
 
     def jacobian(self, mean: Tensor, control: Tensor | None) -> Tensor:
@@ -303,7 +312,7 @@ class RangeBearingObservation(GaussianObservation):
 
     def _range_bearing(self, s: Tensor) -> Tensor:
         d = s[..., :2] - self.site.to(s.dtype)
-        return torch.stack([d.norm(dim=-1), torch.atan2(d[..., 1], d[..., 0])], dim=-1)
+        return torch.stack([torch.hypot(d[..., 0], d[..., 1]), torch.atan2(d[..., 1], d[..., 0])], dim=-1)
 
     def residual(self, z: Tensor, z_hat: Tensor) -> Tensor:
         return torch.stack([z[..., 0] - z_hat[..., 0], wrap_angle(z[..., 1] - z_hat[..., 1])], dim=-1)

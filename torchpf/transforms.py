@@ -1,26 +1,38 @@
-"""TorchRL transforms that put a filter between an env's noisy sensor and the agent (SPEC "torchpf").
+"""TorchRL transforms that put a filter between an env's noisy sensor and the agent.
 
 ``TransformedEnv(env, ParticleFilterTransform())`` keeps one particle cloud per env (per row of any
-batch shape, ``SerialEnv``/``ParallelEnv`` included), reads the action taken at each step, updates
-the cloud with the new reading, and writes the estimate under ``observation`` (the raw value moves
-to ``measurement``). :class:`KalmanFilterTransform` does the same with the exact Kalman filter
-(extended Kalman for the radar model), so every experiment can compare none / kf / pf.
+batch shape, ``[]`` and ``SerialEnv``/``ParallelEnv`` included), reads the action taken at each step,
+updates the cloud with the new reading, and writes the estimate under ``observation`` (the raw value
+moves to ``measurement``). :class:`KalmanFilterTransform` does the same with the exact Kalman filter
+(extended Kalman for the radar model, one 1-D Kalman filter per radar on the car), so every
+experiment can compare none / kf / pf.
 
 The transforms are thin adapters: the maths is in :mod:`torchpf.filter` and :mod:`torchpf.kalman`,
-what is filtered in the env's :meth:`state_space_model` (found automatically when ``model=None``).
-The model's hooks say which key the likelihood reads (``model.measurement``), how an action becomes
-a control (``model.control``), and what to write (``model.output``).
+what is filtered in the env's :meth:`state_space_model` (found from the env the transform is
+appended to when ``model=None``). The model's hooks say which key the likelihood reads
+(``model.observation_key``, the transform's ``in_keys``), how an action becomes a control
+(``model.control``), and what to write (``model.output``, under the transform's ``out_keys``).
 
-Filter state lives in the tensordict, not in the module (an evaluation rollout on the same
-transform cannot clobber a collector's state), registered in the observation and state specs:
-the cloud under ``("pf", "_particles")``/``("pf", "_log_weights")`` (keys starting with ``_`` are
-dropped by TorchRL collectors, so clouds never reach replay buffers), the diagnostics
-``("pf", "ess")``, ``("pf", "log_evidence")``, ``("pf", "collapses")``. On a partial reset (the
-``_reset`` mask) only the reset rows get a fresh cloud (drawn for those rows alone); every other
-row's state is left unchanged.
+What lives where:
 
-Seeding: ``TransformedEnv.set_seed`` seeds only the base env; seed the filter's own generator
-with ``seed=`` or :meth:`set_seed`.
+* the filter's state lives in the tensordict, beside the env's own episode state, registered in the
+  observation and the state specs: the cloud under ``("pf", "_particles")``/``("pf", "_log_weights")``
+  (TorchRL collectors drop keys starting with ``_``, so clouds never reach replay buffers), the
+  diagnostics ``("pf", "ess")``, ``("pf", "log_evidence")``, ``("pf", "collapses")``, shaped
+  ``[*B, 1]`` like TorchRL's other per-env scalars (``[*B, 5]`` for the car's per-radar filter). An
+  evaluation rollout on the same env therefore cannot disturb a collector's filters. On a partial
+  reset (the ``_reset`` mask) only the reset rows get a fresh cloud (drawn for those rows alone);
+  every other row's state is left unchanged;
+* the module holds its settings, a model given as ``model=`` (its parameters are its
+  ``state_dict``), and its random generator. A model found from the env is derived state: it is
+  re-derived from the new parent after ``clone()`` or re-attachment, and is not in the ``state_dict``;
+* randomness: ``transform.generator`` is ``None`` by default, and the filter draws from torch's
+  global RNG (``torch.manual_seed`` reproduces it); ``seed=`` or :meth:`set_seed` gives it its own
+  ``torch.Generator``, saved by ``state_dict()`` (as extra state). ``TransformedEnv.set_seed``
+  seeds only the base env: :func:`seed_filters` seeds every filter inside an env or a ``Compose``.
+
+A normalising transform (``ObservationNorm``, ``VecNorm``) placed *before* the filter on the key it
+reads or writes triggers a warning: the filter needs raw readings; put the normaliser after it.
 
 Example::
 
@@ -30,22 +42,28 @@ Example::
     >>> env = TransformedEnv(GridNavEnv(batch_size=[8]), ParticleFilterTransform(num_particles=200, seed=0))
     >>> td = env.rollout(50, break_when_any_done=False)
     >>> td["next", "observation"].shape, td["next", "pf", "ess"].shape
-    (torch.Size([8, 50, 2]), torch.Size([8, 50]))
+    (torch.Size([8, 50, 2]), torch.Size([8, 50, 1]))
 """
 
 from __future__ import annotations
 
+import operator
+import warnings
 from typing import NamedTuple
 
 import torch
 from tensordict import TensorDictBase
-from torch import Tensor
+from tensordict.utils import unravel_key
+from torch import Tensor, nn
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import EnvBase, Transform, TransformedEnv
+from torchrl.envs import Compose, EnvBase, ObservationNorm, Transform, TransformedEnv, VecNorm, VecNormV2
 from torchrl.envs.batched_envs import BatchedEnvBase
 
 from torchpf.filter import FilterState, ParticleFilter
-from torchpf.kalman import KalmanFilter, KalmanState
+from torchpf.kalman import KalmanFilter, KalmanState, check_model
+
+DEFAULT_NUM_PARTICLES = 500  # the paper's grid filter; models may carry their own count
+NORMALISERS = (ObservationNorm, VecNorm, VecNormV2)
 
 
 def find_state_space_model(env: EnvBase):
@@ -75,105 +93,221 @@ def find_state_space_model(env: EnvBase):
                      "state_space_model() method; pass model= (a torchpf.models.StateSpaceModel)")
 
 
-DEFAULT_NUM_PARTICLES = 500  # the paper's grid filter; models may carry their own count
+def seed_filters(module: nn.Module, seed: int | None) -> None:
+    """Call :meth:`set_seed` on every filter transform inside ``module`` (a ``TransformedEnv``, a
+    ``Compose``, a transform). ``TransformedEnv.set_seed`` reaches only the base env."""
+    for sub in module.modules():
+        if isinstance(sub, _FilterTransform):
+            sub.set_seed(seed)
+
+
+def _flat_transforms(transform: Transform):
+    if isinstance(transform, Compose):
+        for t in transform.transforms:
+            yield from _flat_transforms(t)
+    else:
+        yield transform
+
+
+def _same_device(generator: torch.Generator, device: torch.device) -> bool:
+    return generator.device.type == device.type and (device.index is None or generator.device.index == device.index)
 
 
 class _FilterTransform(Transform):
-    """Shared machinery: spec registration, state (un)packing, reset and step. Subclasses say which
-    filter to build and how its state tuple is laid out."""
+    """Shared machinery: keys, model resolution, seeding, spec registration, state (un)packing, reset
+    and step. Subclasses say which filter to build and how its state tuple is laid out."""
 
     invertible = False
     state_class: type[NamedTuple]
     # state fields kept private (dropped by collectors) vs. public diagnostics
     private_fields: tuple[str, ...]
+    diagnostic_fields: tuple[str, ...] = ("log_evidence", "collapses")  # per-row scalars: [*B, 1]
 
     def __init__(self, model=None, *, out_key="observation", measurement_key="measurement",
                  prefix: str = "pf", seed: int | None = None):
-        super().__init__(in_keys=[], out_keys=[])
-        if not isinstance(out_key, (str, tuple)) or not isinstance(measurement_key, (str, tuple)):
-            raise ValueError(f"out_key and measurement_key must be tensordict keys, got {out_key!r}, "
-                             f"{measurement_key!r}")
-        if out_key == measurement_key:
+        for name, key in (("out_key", out_key), ("measurement_key", measurement_key)):
+            if not isinstance(key, (str, tuple)) or not key or (
+                    isinstance(key, tuple) and not all(isinstance(k, str) and k for k in key)):
+                raise ValueError(f"{name} must be a tensordict key (a str or a tuple of str), got {key!r}")
+        if unravel_key(out_key) == unravel_key(measurement_key):
             raise ValueError(f"out_key and measurement_key must differ, both are {out_key!r}")
-        self._model = model
-        self._filter = None
-        self.out_key = out_key
-        self.measurement_key = measurement_key
+        if not isinstance(prefix, str) or not prefix or prefix.startswith("_"):
+            raise ValueError(f"prefix must be a non-empty str not starting with '_', got {prefix!r}")
+        if model is not None and not isinstance(model, nn.Module):
+            raise ValueError(f"model must be a torchpf.models.StateSpaceModel (an nn.Module), got "
+                             f"{type(model).__name__}")
+        super().__init__(out_keys=[out_key])
+        self.__dict__["_derived"] = None  # (model, filter) for the current parent: see _resolve
+        if model is not None:
+            self._modules["model"] = model  # a registered submodule, read through the ``model`` property
+        self.out_key = unravel_key(out_key)
+        self.measurement_key = unravel_key(measurement_key)
         self.prefix = prefix
-        self._seed = seed
-        self.generator: torch.Generator | None = None
+        self.set_seed(seed)
 
-    # -- set-up ----------------------------------------------------------------------------------
+    # -- model and filter ------------------------------------------------------------------------
     def _build_filter(self, model):
         raise NotImplementedError
 
+    def _resolve(self) -> tuple[nn.Module, nn.Module]:
+        """``(model, filter)``: the ``model=`` given, or the parent env's model moved to its device."""
+        derived = self.__dict__["_derived"]
+        if derived is not None:
+            return derived
+        model = self._modules.get("model")
+        parent = self.parent
+        if model is None:
+            if parent is None:
+                raise ValueError(f"{type(self).__name__} has no model: append it to an env with "
+                                 "state_space_model(), or pass model=")
+            model = find_state_space_model(parent)
+        if parent is not None:
+            if parent.device is not None:
+                model = model.to(parent.device)
+            self._warn_if_normalised(parent, model)
+        derived = (model, self._build_filter(model))
+        self.__dict__["_derived"] = derived
+        return derived
+
+    def _forget(self) -> None:
+        self.__dict__["_derived"] = None
+
+    @property
+    def model(self) -> nn.Module:
+        """The state-space model filtered: the ``model=`` given, else the parent env's."""
+        return self._resolve()[0]
+
     @property
     def filter(self):
-        """The underlying :class:`ParticleFilter` or :class:`KalmanFilter` (built on first use)."""
-        if self._filter is None:
-            model = self._model
-            if model is None:
-                if self.parent is None:
-                    raise ValueError(f"{type(self).__name__} has no model: append it to an env with "
-                                     "state_space_model(), or pass model=")
-                model = find_state_space_model(self.parent)
-            device = self.parent.device if self.parent is not None and self.parent.device is not None else None
-            if device is not None:
-                model = model.to(device)
-            self._model = model
-            self._filter = self._build_filter(model)
-        return self._filter
+        """The underlying :class:`ParticleFilter` or :class:`KalmanFilter`."""
+        return self._resolve()[1]
+
+    def _known_model(self):
+        """The model if it is given or can be found now (``None`` before the transform is attached)."""
+        if "model" in self._modules or self.__dict__["_derived"] is not None:
+            return self.model
+        try:
+            return self.model if self.parent is not None else None
+        except ValueError:
+            return None
 
     @property
-    def model(self):
-        return self.filter.model
+    def in_keys(self) -> list:
+        """``[the key the likelihood reads]`` (``[]`` while no model is known)."""
+        model = self._known_model()
+        return [] if model is None else [unravel_key(model.observation_key)]
 
-    def set_seed(self, seed: int) -> None:
-        """Seed the filter's own random generator (``TransformedEnv.set_seed`` does not reach it)."""
-        self._seed = int(seed)
-        self.generator = None
+    def _warn_if_normalised(self, parent: EnvBase, model) -> None:
+        keys = {unravel_key(model.observation_key), self.out_key}
+        env = parent
+        while isinstance(env, TransformedEnv):
+            for t in _flat_transforms(env.transform):
+                hit = keys & set(t.out_keys or t.in_keys) if isinstance(t, NORMALISERS) else set()
+                if hit:
+                    warnings.warn(f"{type(t).__name__} precedes {type(self).__name__} on {sorted(hit, key=str)}: "
+                                  "the filter takes normalised values for raw readings (its likelihood and "
+                                  "estimate are then wrong); place the normalising transform after the filter",
+                                  UserWarning, stacklevel=3)
+            env = env.base_env
 
-    def _gen(self, device) -> torch.Generator:
-        if self.generator is None or self.generator.device != torch.device(device):
-            self.generator = torch.Generator(device=device)
-            if self._seed is None:
-                self.generator.seed()
-            else:
-                self.generator.manual_seed(self._seed)
-        return self.generator
+    # -- TorchRL's parent bookkeeping: a model found from the env belongs to that env ----------------
+    def set_container(self, container) -> None:
+        super().set_container(container)
+        self._forget()
 
-    def _key(self, field: str):
-        name = f"_{field}" if field in self.private_fields else field
-        return (self.prefix, name)
+    def reset_parent(self) -> None:
+        super().reset_parent()
+        self._forget()
 
-    def _state_specs(self, batch_shape: torch.Size, device, dtype) -> dict[str, tuple[tuple, torch.dtype]]:
+    def empty_cache(self) -> None:
+        super().empty_cache()
+        self._forget()
+
+    def clone(self):
+        copy = super().clone()
+        copy._forget()
+        if self.generator is not None:  # its own generator, in the same state
+            copy.generator = torch.Generator(device=self.generator.device)
+            copy.generator.set_state(self.generator.get_state())
+        return copy
+
+    # -- seeding ---------------------------------------------------------------------------------
+    def set_seed(self, seed: int | None) -> None:
+        """Give the filter its own ``torch.Generator`` seeded with ``seed`` (``None``: draw from torch's
+        global RNG). ``TransformedEnv.set_seed`` does not reach it: see :func:`seed_filters`."""
+        if seed is not None:
+            try:
+                seed = operator.index(seed)
+            except TypeError:
+                raise ValueError(f"seed must be an int or None, got {seed!r}") from None
+        self._seed = seed
+        self.generator = None if seed is None else torch.Generator().manual_seed(seed)
+
+    def _generator(self, device: torch.device) -> torch.Generator | None:
+        gen = self.generator
+        if gen is not None and not _same_device(gen, device):  # first use on another device: same seed there
+            gen = self.generator = torch.Generator(device=device).manual_seed(self._seed)
+        return gen
+
+    def get_extra_state(self) -> dict:
+        gen = self.generator
+        return {"seed": self._seed, "generator": None if gen is None else gen.get_state(),
+                "device": None if gen is None else str(gen.device)}
+
+    def set_extra_state(self, state: dict) -> None:
+        self._seed = state["seed"]
+        if state["generator"] is None:
+            self.generator = None
+        else:
+            self.generator = torch.Generator(device=state["device"])
+            self.generator.set_state(state["generator"])
+
+    # -- state fields and their tensordict layout --------------------------------------------------
+    def _state_fields(self, model) -> dict[str, tuple[tuple, torch.dtype]]:
+        """Each state field's trailing shape (after the filter batch ``[*B, *model.batch_shape]``) and dtype."""
         raise NotImplementedError
 
     def _diagnostics(self, state) -> dict[str, Tensor]:
         return {}
 
+    def _key(self, field: str):
+        return (self.prefix, f"_{field}" if field in self.private_fields else field)
+
+    def _diag_shape(self, batch: torch.Size, model) -> torch.Size:
+        """A per-filter scalar's shape in the tensordict: ``[*B, 1]``, or ``[*B, *model.batch_shape]``."""
+        return batch + (model.batch_shape if len(model.batch_shape) else torch.Size([1]))
+
+    def _td_shapes(self, batch: torch.Size, model) -> dict[str, tuple[torch.Size, torch.dtype]]:
+        fb = batch + model.batch_shape
+        out = {}
+        for field, (trailing, dtype) in self._state_fields(model).items():
+            shape = self._diag_shape(batch, model) if field in self.diagnostic_fields else fb + trailing
+            out[field] = (shape, dtype)
+        return out
+
     # -- specs -----------------------------------------------------------------------------------
     def _add_specs(self, spec: Composite, with_outputs: bool) -> Composite:
         model = self.model
-        batch_shape = torch.Size(spec.shape) + model.batch_shape
-        device = spec.device
-        dtype = torch.get_default_dtype()
-        for field, (shape, dt) in self._state_specs(batch_shape, device, dtype).items():
-            spec[self._key(field)] = Unbounded(shape=(*batch_shape, *shape), dtype=dt, device=device)
+        batch, device = torch.Size(spec.shape), spec.device
+        for field, (shape, dtype) in self._td_shapes(batch, model).items():
+            spec[self._key(field)] = Unbounded(shape=shape, dtype=dtype, device=device)
         if with_outputs:
-            for name in self._diagnostic_names():
-                spec[(self.prefix, name)] = Unbounded(shape=batch_shape, dtype=dtype, device=device)
+            for name in self._diagnostics_names():
+                spec[(self.prefix, name)] = Unbounded(shape=self._diag_shape(batch, model),
+                                                      dtype=torch.get_default_dtype(), device=device)
         return spec
 
-    def _diagnostic_names(self) -> tuple[str, ...]:
+    def _diagnostics_names(self) -> tuple[str, ...]:
         return ()
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        if self.out_key in observation_spec.keys(True, True):
-            observation_spec[self.measurement_key] = observation_spec[self.out_key].clone()
-        else:
-            raise ValueError(f"{type(self).__name__}: out_key {self.out_key!r} is not in the env's "
-                             f"observation spec (keys: {list(observation_spec.keys(True, True))})")
+        keys = list(observation_spec.keys(True, True))
+        for role, key in (("out_key", self.out_key), ("the model's observation_key",
+                                                      unravel_key(self.model.observation_key))):
+            if key not in keys:
+                raise ValueError(f"{type(self).__name__}: {role} {key!r} is not in the env's observation spec "
+                                 f"(keys: {keys})")
+        observation_spec[self.measurement_key] = observation_spec[self.out_key].clone()
         return self._add_specs(observation_spec, with_outputs=True)
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
@@ -183,58 +317,75 @@ class _FilterTransform(Transform):
         return input_spec
 
     # -- state in and out of tensordicts -----------------------------------------------------------
-    def _read_state(self, tensordict: TensorDictBase):
+    def _read_state(self, tensordict: TensorDictBase, model):
         values = [tensordict.get(self._key(f), None) for f in self.state_class._fields]
-        return None if any(v is None for v in values) else self.state_class(*values)
+        if any(v is None for v in values):
+            return None
+        fb = tensordict.batch_size + model.batch_shape
+        return self.state_class(*(v.reshape(fb) if f in self.diagnostic_fields else v
+                                  for f, v in zip(self.state_class._fields, values)))
 
-    def _write(self, td: TensorDictBase, state) -> TensorDictBase:
+    def _write(self, td: TensorDictBase, state, model, flt) -> TensorDictBase:
+        diag = self._diag_shape(td.batch_size, model)
         for field, value in zip(self.state_class._fields, state):
-            td.set(self._key(field), value)
+            td.set(self._key(field), value.reshape(diag) if field in self.diagnostic_fields else value)
         for name, value in self._diagnostics(state).items():
-            td.set((self.prefix, name), value)
-        raw = td.get(self.out_key)
-        estimate = self.model.output(self.filter.estimate(state)).to(raw.dtype)
+            td.set((self.prefix, name), value.reshape(diag))
+        raw = td.get(self.out_key, None)
+        if raw is None:
+            self._missing(td, "out_key", self.out_key)
+        estimate = model.output(flt.estimate(state)).to(raw.dtype)
         td.set(self.measurement_key, raw)
         td.set(self.out_key, estimate.reshape(raw.shape))
         return td
 
-    def _filter_batch(self, td: TensorDictBase) -> torch.Size:
-        return td.batch_size + self.model.batch_shape
+    def _blank_state(self, batch: torch.Size, model, device):
+        fields = self._state_fields(model)
+        fb = batch + model.batch_shape
+        return self.state_class(*(torch.zeros(*fb, *fields[f][0], dtype=fields[f][1], device=device)
+                                  for f in self.state_class._fields))
+
+    def _missing(self, td: TensorDictBase, role: str, key) -> None:
+        raise ValueError(f"{type(self).__name__}: {role} {key!r} is not in the env's output (keys: "
+                         f"{list(td.keys(True, True))})")
+
+    def _measurement(self, td: TensorDictBase, model) -> Tensor:
+        observation = model.measurement(td) if model.observation_key in td.keys(True) else None
+        if observation is None:
+            self._missing(td, "the model's observation_key", model.observation_key)
+        return observation
 
     # -- the hooks TorchRL calls -------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        flt = self.filter
-        batch = self._filter_batch(tensordict_reset)
-        observation = self.model.measurement(tensordict_reset)
-        gen = self._gen(observation.device)
+        model, flt = self._resolve()
+        batch = tensordict_reset.batch_size
+        observation = self._measurement(tensordict_reset, model)
+        gen = self._generator(observation.device)
         reset = tensordict.get("_reset", None) if tensordict is not None else None
         if reset is None or bool(reset.all()):
-            return self._write(tensordict_reset, flt.init(batch, observation=observation, generator=gen))
+            state = flt.init(batch + model.batch_shape, observation=observation, generator=gen)
+            return self._write(tensordict_reset, state, model, flt)
         # Partial reset: fresh rows are drawn for the masked envs only. TorchRL's maybe_reset passes
         # the "_reset" mask alone (no state): the other rows then get a blank placeholder, which
         # TorchRL replaces with those rows' previous values when it merges the reset output back.
-        old = self._read_state(tensordict)
+        old = self._read_state(tensordict, model)
         if old is None:
-            old = self._blank_state(batch, observation.device)
-        env_mask = reset.reshape(tensordict_reset.batch_size)
-        mask = env_mask.reshape(*env_mask.shape, *([1] * len(self.model.batch_shape))).expand(batch)
-        return self._write(tensordict_reset, flt.reset(old, mask, observation=observation, generator=gen))
-
-    def _blank_state(self, batch: torch.Size, device):
-        specs = self._state_specs(batch, device, torch.get_default_dtype())
-        return self.state_class(*(torch.zeros(*batch, *shape, dtype=dt, device=device)
-                                  for shape, dt in (specs[f] for f in self.state_class._fields)))
+            old = self._blank_state(batch, model, observation.device)
+        env_mask = reset.reshape(batch)
+        mask = env_mask.reshape(*batch, *([1] * len(model.batch_shape))).expand(batch + model.batch_shape)
+        state = flt.reset(old, mask, observation=observation, generator=gen)
+        return self._write(tensordict_reset, state, model, flt)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        flt = self.filter
-        state = self._read_state(tensordict)
+        model, flt = self._resolve()
+        state = self._read_state(tensordict, model)
         if state is None:
             raise KeyError(f"{type(self).__name__}: no filter state in the tensordict passed to step(); "
                            "call env.reset() first and pass its output on")
-        observation = self.model.measurement(next_tensordict)
-        control = self.model.control(tensordict)
-        state = flt.step(state, observation, control, generator=self._gen(observation.device))
-        return self._write(next_tensordict, state)
+        observation = self._measurement(next_tensordict, model)
+        control = model.control(tensordict)
+        state = flt.step(state, observation, control, generator=self._generator(observation.device))
+        return self._write(next_tensordict, state, model, flt)
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return next_tensordict
@@ -243,20 +394,52 @@ class _FilterTransform(Transform):
         raise NotImplementedError(f"{type(self).__name__} filters inside an env (it needs the env's "
                                   "step order); append it to a TransformedEnv")
 
+    # -- printing --------------------------------------------------------------------------------
+    def _settings(self) -> dict:
+        return {}
+
+    def __repr__(self) -> str:
+        fields = {"in_keys": self.in_keys, "out_keys": self.out_keys, **self._settings(),
+                  "measurement_key": self.measurement_key, "prefix": self.prefix, "seed": self._seed}
+        return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in fields.items())})"
+
 
 class ParticleFilterTransform(_FilterTransform):
-    """A :class:`torchpf.ParticleFilter` as a TorchRL transform.
+    """A :class:`torchpf.ParticleFilter` as a TorchRL transform (see the module docstring).
 
     Args:
-        model: the state-space model; ``None`` takes ``env.state_space_model()`` from the env.
+        model: the state-space model; ``None`` takes ``env.state_space_model()`` from the env it is
+            appended to (re-derived after ``clone()`` or re-attachment).
         num_particles: particles per filter; ``None`` takes the model's ``num_particles`` attribute if it
             has one (the car's per-radar filter: 30), else 500 (the paper's grid filter).
         resampling, ess_threshold, gradient: as :class:`torchpf.ParticleFilter`.
         out_key: where the estimate goes (default ``"observation"``); its raw value moves to
             ``measurement_key`` (default ``"measurement"``).
         prefix: the sub-tensordict holding state and diagnostics (default ``"pf"``).
-        seed: seed of the filter's own ``torch.Generator``.
+        seed: seed of the filter's own ``torch.Generator`` (default ``None``: torch's global RNG).
         compile: forwarded to the filter (opt-in ``torch.compile``), if the filter supports it.
+
+    Keys: reads ``in_keys`` (the model's ``observation_key``: ``"radar"`` or ``"observation"`` on the
+    grid, ``"observation"`` on the car) and the action; writes ``out_keys``, ``measurement_key``,
+    ``(prefix, "ess" | "log_evidence" | "collapses")`` ``[*B, 1]`` (``[*B, 5]`` per-radar on the car)
+    and the cloud ``(prefix, "_particles" | "_log_weights")``.
+
+    Example::
+
+        >>> import torch
+        >>> from torchrl.envs import Compose, RewardSum, StepCounter, TransformedEnv
+        >>> from envs.grid import GridNavEnv
+        >>> from torchpf import ParticleFilterTransform
+        >>> pf = ParticleFilterTransform(num_particles=100)
+        >>> env = TransformedEnv(GridNavEnv(), Compose(pf, StepCounter(), RewardSum()))
+        >>> pf
+        ParticleFilterTransform(in_keys=['radar'], out_keys=['observation'], num_particles=100, \
+resampling='systematic', ess_threshold=0.5, measurement_key='measurement', prefix='pf', seed=None)
+        >>> _ = torch.manual_seed(0)  # the filter draws from torch's global RNG unless given seed=
+        >>> _ = env.set_seed(0)  # the env's own generator
+        >>> td = env.rollout(10, break_when_any_done=False)
+        >>> td["next", "observation"].shape, td["next", "measurement"].shape, td["next", "pf", "ess"].shape
+        (torch.Size([10, 2]), torch.Size([10, 2]), torch.Size([10, 1]))
     """
 
     state_class = FilterState
@@ -265,18 +448,20 @@ class ParticleFilterTransform(_FilterTransform):
     def __init__(self, model=None, num_particles: int | None = None, resampling: str = "systematic",
                  ess_threshold: float = 0.5, gradient: str | None = None, *, out_key="observation",
                  measurement_key="measurement", prefix: str = "pf", seed: int | None = None, **filter_kwargs):
-        super().__init__(model, out_key=out_key, measurement_key=measurement_key, prefix=prefix, seed=seed)
         # validate now: bad values fail where they enter, not at the first reset
-        ParticleFilter(torch.nn.Module(), num_particles=DEFAULT_NUM_PARTICLES if num_particles is None
+        ParticleFilter(nn.Module(), num_particles=DEFAULT_NUM_PARTICLES if num_particles is None
                        else num_particles, resampling=resampling, ess_threshold=ess_threshold,
                        gradient=gradient, **filter_kwargs)
+        super().__init__(model, out_key=out_key, measurement_key=measurement_key, prefix=prefix, seed=seed)
         self._num_particles = num_particles
         self.filter_kwargs = dict(resampling=resampling, ess_threshold=ess_threshold, gradient=gradient,
                                   **filter_kwargs)
 
     @property
-    def num_particles(self) -> int:
-        return self.filter.num_particles
+    def num_particles(self) -> int | None:
+        """Particles per filter (``None`` while it depends on a model not known yet)."""
+        model = self._known_model()
+        return self._num_particles if model is None else self.filter.num_particles
 
     def _build_filter(self, model):
         n = self._num_particles
@@ -284,23 +469,45 @@ class ParticleFilterTransform(_FilterTransform):
             n = int(getattr(model, "num_particles", DEFAULT_NUM_PARTICLES))
         return ParticleFilter(model, num_particles=n, **self.filter_kwargs)
 
-    def _state_specs(self, batch_shape, device, dtype):
-        n, d = self.num_particles, self.model.state_dim
-        return {"particles": ((n, d), dtype), "log_weights": ((n,), dtype), "log_evidence": ((), dtype),
-                "collapses": ((), torch.int64)}
+    def _state_fields(self, model):
+        dtype = torch.get_default_dtype()
+        n = self.filter.num_particles
+        return {"particles": ((n, model.state_dim), dtype), "log_weights": ((n,), dtype),
+                "log_evidence": ((), dtype), "collapses": ((), torch.int64)}
 
-    def _diagnostic_names(self):
+    def _diagnostics_names(self):
         return ("ess",)
 
     def _diagnostics(self, state):
         return {"ess": ParticleFilter.ess(state)}
+
+    def _settings(self) -> dict:
+        kw = {k: v for k, v in self.filter_kwargs.items() if k != "gradient" or v is not None}
+        return {"num_particles": self.num_particles, **kw}
 
 
 class KalmanFilterTransform(_FilterTransform):
     """A :class:`torchpf.KalmanFilter` (EKF for a nonlinear sensor) as a TorchRL transform.
 
     Same keys as :class:`ParticleFilterTransform` with ``prefix="kf"``: state ``("kf", "_mean")``,
-    ``("kf", "_cov")``, diagnostics ``("kf", "log_evidence")``, ``("kf", "collapses")``.
+    ``("kf", "_cov")``, diagnostics ``("kf", "log_evidence")``, ``("kf", "collapses")`` ``[*B, 1]``.
+    On the car it runs one 1-D Kalman filter per radar under the per-radar particle filter's
+    turn-aware prediction (diagnostics ``[*B, 5]``); a model it cannot filter (the car's pose model:
+    no Gaussian form) is refused with a ``ValueError`` when the model is known (at construction for
+    ``model=``, else when the transform first meets its env).
+
+    Example::
+
+        >>> from torchrl.envs import TransformedEnv
+        >>> from envs.grid import GridNavEnv
+        >>> from torchpf import KalmanFilterTransform
+        >>> env = TransformedEnv(GridNavEnv(batch_size=[4], obs_model="cartesian"), KalmanFilterTransform())
+        >>> env.transform
+        KalmanFilterTransform(in_keys=['observation'], out_keys=['observation'], measurement_key='measurement', \
+prefix='kf', seed=None)
+        >>> td = env.rollout(5, break_when_any_done=False)
+        >>> td["next", "observation"].shape, td["next", "kf", "log_evidence"].shape
+        (torch.Size([4, 5, 2]), torch.Size([4, 5, 1]))
     """
 
     state_class = KalmanState
@@ -308,12 +515,14 @@ class KalmanFilterTransform(_FilterTransform):
 
     def __init__(self, model=None, *, out_key="observation", measurement_key="measurement",
                  prefix: str = "kf", seed: int | None = None):
+        if model is not None:
+            check_model(model)
         super().__init__(model, out_key=out_key, measurement_key=measurement_key, prefix=prefix, seed=seed)
 
     def _build_filter(self, model):
         return KalmanFilter(model)
 
-    def _state_specs(self, batch_shape, device, dtype):
-        d = self.model.state_dim
+    def _state_fields(self, model):
+        d, dtype = model.state_dim, torch.get_default_dtype()
         return {"mean": ((d,), dtype), "cov": ((d, d), dtype), "log_evidence": ((), dtype),
                 "collapses": ((), torch.int64)}
