@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce") / "results"
-    report = reproduce.main(["--scale", "tiny", "--out", str(out), "--quiet"])
+    report = reproduce.main(["--scale", "tiny", "--out", str(out), "--quiet", "--workers", "2"])  # local Ray
     return out, report
 
 
@@ -96,7 +96,7 @@ def test_second_call_reuses_every_finished_unit(tiny):
     before = units(out)
     metrics = out / next(u["out"] for u in before.values() if u["meta"]["stage"] == "qtable") / "metrics.json"
     mtime = metrics.stat().st_mtime_ns
-    reproduce.main(["--scale", "tiny", "--out", str(out), "--quiet"])
+    reproduce.main(["--scale", "tiny", "--out", str(out), "--quiet", "--workers", "0"])
     after = units(out)
     assert all(after[n]["status"] == "reused" for n, u in before.items() if u["status"] == "done")
     assert metrics.stat().st_mtime_ns == mtime
@@ -108,7 +108,7 @@ def test_interrupted_unit_resumes_from_its_checkpoint(tiny):
     unit = units(out)["qtable/pf-s1"]
     run = out / unit["out"]
     (run / "metrics.json").unlink()  # as if the process died after its last checkpoint
-    reproduce.main(["--scale", "tiny", "--out", str(out), "--quiet", "--stages", "qtable"])
+    reproduce.main(["--scale", "tiny", "--out", str(out), "--quiet", "--stages", "qtable", "--workers", "0"])
     after = units(out)
     assert after["qtable/pf-s1"]["status"] == "done"
     assert all(u["status"] == "reused" for n, u in after.items() if n != "qtable/pf-s1" and

@@ -6,7 +6,8 @@ Run it::
     python -m trainers.reproduce --quick            # every stage in a few minutes; not the paper's numbers
     python -m trainers.reproduce --scale medium --seeds 3 --out results/
     python -m trainers.reproduce --stages qtable sweep
-    python -m trainers.reproduce --workers 2        # the units on a local Ray, two at a time
+    python -m trainers.reproduce --workers 2        # the units on a local Ray, two at a time (default: a core each)
+    python -m trainers.reproduce --address auto     # on a running Ray cluster (run dirs on a path every node sees)
 
 The stages, each a grid of units from :mod:`trainers.experiments` (one trainer run per unit, in
 ``OUT/<stage>/``): ``qtable``, tabular Q-learning with no filter, the (extended) Kalman filter and the
@@ -22,6 +23,7 @@ where it stopped. ``OUT/units.json`` records every unit and how it went; the rep
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -76,8 +78,9 @@ def build_parser(stages: list[str], scales: dict) -> cli.OneLineParser:
     p.add_argument("--stages", nargs="+", choices=stages, default=list(stages), help="stages to run")
     p.add_argument("--neat-pf-model", choices=("radar", "pose"), default="radar",
                    help="the NEAT filter: one filter per radar (the paper's) or Monte Carlo localisation")
-    p.add_argument("--workers", type=cli.non_negative_int, default=0,
-                   help="units at once on a local Ray (0: one after another in this process)")
+    p.add_argument("--workers", type=cli.non_negative_int, default=os.cpu_count() or 1,
+                   help="units at once on a local Ray, one CPU and one torch thread each (0: one after another "
+                        "in this process, without Ray)")
     p.add_argument("--address", default=None, help="a Ray cluster to run the units on: auto or ray://HOST:PORT")
     p.add_argument("--out", default="results", help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
