@@ -3,8 +3,9 @@ the paper's way (one NumPy filter per env, a Python loop over envs), all in one 
 
     python -m benchmarks.env [--batch 1024] [--particles 500] [--steps 100] [--loop-envs 8] [--device cpu]
 
-Printed: env-steps/s for each, the transform's overhead over a bare ``ParticleFilter.step`` of the same
-shape (target: at most +20 %), and the per-env-step speed-up over the NumPy loop (target: >= 50x).
+Printed: env-steps/s for each, the transform's cost over a bare ``ParticleFilter.step`` of the same
+shape (target: at most 1.1x), and the per-env-step speed-up over the NumPy loop (target: >= 50x; when
+missed, the ceiling that batching alone allows).
 """
 
 from __future__ import annotations
@@ -17,8 +18,12 @@ import numpy as np
 import torch
 from torchrl.envs import TransformedEnv
 
+from benchmarks.baselines import NumpyParticleFilter
 from envs.grid import GridNavEnv
 from torchpf import KalmanFilterTransform, ParticleFilter, ParticleFilterTransform
+
+TARGET_OVERHEAD = 1.10  # the transform's cost over the env alone, in bare filter steps
+TARGET_SPEEDUP = 50.0  # against the NumPy per-env loop, per env-step
 
 
 def _time(fn, steps: int, warmup: int = 5) -> float:
@@ -69,55 +74,51 @@ def bare_filter_step_time(env: GridNavEnv, num_particles: int, steps: int) -> fl
 class NumpyLoopGrid:
     """The paper's way: one env and one NumPy particle filter per episode, a Python loop over envs.
 
-    The filter is vectorised over particles (the fair version of the paper's code): propagate,
-    range-bearing log-likelihood, logsumexp normalisation, ESS-triggered systematic resampling, mean.
+    Each filter is :class:`benchmarks.baselines.NumpyParticleFilter` (vectorised over its particles, the
+    fair version of the paper's code) on the radar model.
     """
 
     def __init__(self, env: GridNavEnv, num_envs: int, num_particles: int, seed: int = 0):
         self.rng = np.random.default_rng(seed)
-        self.n, self.num_envs = num_particles, num_envs
+        self.num_envs = num_envs
         self.disp = env.displacements.cpu().numpy().astype(np.float64)
         self.start = env.start.cpu().numpy().astype(np.float64)
         self.sp, self.sr, self.sb = env.process_sigma, env.range_sigma, env.bearing_sigma
         self.site = env.radar_site.cpu().numpy().astype(np.float64)
         self.lo, self.hi = env.lo, env.hi
-        self.pos = [self.start + self.sp * self.rng.standard_normal(2) for _ in range(num_envs)]
-        self.particles = [self.start + self.sp * self.rng.standard_normal((self.n, 2)) for _ in range(num_envs)]
-        self.logw = [np.full(self.n, -math.log(self.n)) for _ in range(num_envs)]
+        self.filters = [NumpyParticleFilter(num_particles, self.start, self.sp, self.rng, range_sigma=self.sr,
+                                            bearing_sigma=self.sb, site=self.site) for _ in range(num_envs)]
+        self.pos = [self._start(b) for b in range(num_envs)]
 
-    def _filter(self, b: int, action: int, z: np.ndarray) -> np.ndarray:
-        p, lw, n = self.particles[b], self.logw[b], self.n
-        w = np.exp(lw - lw.max())
-        w /= w.sum()
-        if 1.0 / np.sum(w**2) < 0.5 * n:
-            cdf = np.cumsum(w)
-            cdf[-1] = 1.0
-            idx = np.searchsorted(cdf, (np.arange(n) + self.rng.random()) / n)
-            p, lw = p[idx], np.full(n, -math.log(n))
-        p = p + self.disp[action] + self.sp * self.rng.standard_normal((n, 2))
-        d = p - self.site
-        r_hat, b_hat = np.hypot(d[:, 0], d[:, 1]), np.arctan2(d[:, 1], d[:, 0])
-        db = (z[1] - b_hat + np.pi) % (2 * np.pi) - np.pi
-        ll = -0.5 * (((z[0] - r_hat) / self.sr) ** 2 + (db / self.sb) ** 2)
-        lw = lw + ll
-        m = lw.max()
-        lw = lw - (m + np.log(np.exp(lw - m).sum()))
-        self.particles[b], self.logw[b] = p, lw
-        return (np.exp(lw)[:, None] * p).sum(0)
+    def _reading(self, pos: np.ndarray) -> np.ndarray:
+        d = pos - self.site
+        return np.array([np.hypot(*d) + self.sr * self.rng.standard_normal(),
+                         math.atan2(d[1], d[0]) + self.sb * self.rng.standard_normal()])
+
+    def _start(self, b: int) -> np.ndarray:
+        pos = self.start + self.sp * self.rng.standard_normal(2)
+        self.filters[b].reset(self._reading(pos))
+        return pos
 
     def step(self) -> None:
         for b in range(self.num_envs):
             a = int(self.rng.integers(len(self.disp)))
             pos = self.pos[b] + self.disp[a] + self.sp * self.rng.standard_normal(2)
-            d = pos - self.site
-            z = np.array([np.hypot(*d) + self.sr * self.rng.standard_normal(),
-                          math.atan2(d[1], d[0]) + self.sb * self.rng.standard_normal()])
-            self._filter(b, a, z)
-            if np.any(pos < self.lo) or np.any(pos > self.hi):  # episode over: restart env and filter
-                pos = self.start + self.sp * self.rng.standard_normal(2)
-                self.particles[b] = self.start + self.sp * self.rng.standard_normal((self.n, 2))
-                self.logw[b] = np.full(self.n, -math.log(self.n))
-            self.pos[b] = pos
+            self.filters[b].step(self.disp[a], self._reading(pos))
+            outside = np.any(pos < self.lo) or np.any(pos > self.hi)
+            self.pos[b] = self._start(b) if outside else pos  # episode over: restart env and filter
+
+
+def numpy_seconds_per_particle(loop: NumpyLoopGrid, num_particles: int, reps: int = 10) -> float:
+    """Seconds per particle of one NumPy filter step with ``num_particles`` particles (overhead amortised)."""
+    f = NumpyParticleFilter(num_particles, loop.start, loop.sp, loop.rng, range_sigma=loop.sr,
+                            bearing_sigma=loop.sb, site=loop.site)
+    z = loop._reading(loop.start)
+    f.reset(z)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        f.step(np.zeros(2), z)
+    return (time.perf_counter() - t0) / reps / num_particles
 
 
 def main(argv=None) -> dict:
@@ -155,8 +156,16 @@ def main(argv=None) -> dict:
     print(f"\nbare ParticleFilter.step + estimate at B={B}, N={N}: {t_filter * 1e3:.2f} ms "
           f"({B * N / t_filter / 1e6:.1f} M particle-updates/s)")
     print(f"PF transform cost over the env alone: {(t_pf - t_env) * 1e3:.2f} ms/step = {overhead:.2f}x the bare "
-          f"filter step (target <= 1.20)")
-    print(f"PF transform vs the NumPy per-env loop, per env-step: {speedup:.0f}x (target >= 50x)")
+          f"filter step, target <= {TARGET_OVERHEAD:.2f}: {'met' if overhead <= TARGET_OVERHEAD else 'NOT met'}")
+    print(f"PF transform vs the NumPy per-env loop, per env-step: {speedup:.0f}x, target >= {TARGET_SPEEDUP:.0f}x: "
+          f"{'met' if speedup >= TARGET_SPEEDUP else 'NOT met'}")
+    if speedup < TARGET_SPEEDUP:
+        per_particle = numpy_seconds_per_particle(loop, 256 * N)
+        ceiling = t_loop / (N * per_particle)
+        print(f"  ceiling: the loop takes {t_loop * 1e6:.0f} us per env-step, of which NumPy's own arithmetic is "
+              f"{per_particle * 1e9:.1f} ns/particle x {N} = {N * per_particle * 1e6:.0f} us (timed at {256 * N} "
+              f"particles, where call overhead vanishes): batching alone can win at most {ceiling:.1f}x; the rest "
+              f"must come from torch being faster per particle (here {t_pf / (B * N) * 1e9:.1f} ns/particle-step)")
     return {"env": B / t_env, "pf": B / t_pf, "kf": B / t_kf, "loop": 1.0 / t_loop, "overhead": overhead,
             "speedup": speedup}
 

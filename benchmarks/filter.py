@@ -1,54 +1,45 @@
-"""Particle-filter throughput: torchpf against a vectorised NumPy filter, the pfilter package and the
-``torch.randn`` floor, all measured in this process (issue 2 "Benchmark"; SPEC "Speed baselines").
+"""Particle-filter throughput against its targets and baselines, all measured in this process.
 
-Task: B independent 2-D random walks (process sigma 0.07, Cartesian observation sigma 0.05), N = 500
-particles, float32. One *particle-update* is one particle propagated, weighted and (when the row's
-ESS < N/2) resampled, plus that step's weighted-mean estimate. Every filter uses systematic
-resampling triggered by ESS < N/2.
+Tasks (N = 500 particles, float32, systematic resampling when ESS < N/2; one *particle-update* is one
+particle propagated, weighted and, when its row needs it, resampled, plus that step's weighted mean):
 
-* torchpf: :class:`torchpf.ParticleFilter` at B = 256 and B = 1024 (``--compile`` for torch.compile).
-* numpy: the paper's way made fair: NumPy vectorised over ``[B, N, D]`` (log-weights, ESS trigger,
-  systematic resampling of the rows that need it through one flat ``searchsorted``).
-* pfilter: ``pfilter.ParticleFilter`` (0.2.5) with its systematic resampler, one filter per track in a
-  Python loop (the usual per-track way), on a smaller B and reported per particle-update.
-* randn floor: ``torch.randn`` normals per second / D: the noise every filter must draw.
+* linear: B independent 2-D random walks (process sigma 0.07), Cartesian readings (sigma 0.05);
+* radar: the grid env's own model (``GridNavEnv.state_space_model()``: range-bearing radar, the
+  actions' displacements as controls).
+
+Rows: :class:`torchpf.ParticleFilter` at B = 256, 1024 (both tasks) and 65536 (linear); the paper's way,
+one :class:`benchmarks.baselines.NumpyParticleFilter` per track in a Python loop; NumPy vectorised over
+``[B, N, D]``; the ``pfilter`` package if installed; the ``torch.randn`` floor (the noise every filter
+draws). Targets: >= 80 M particle-updates/s (linear) and >= 60 M (radar) at B = 1024; per particle,
+B = 65536 no slower than B = 1024. A missed target is followed by its ceiling: the step's parts, each
+timed alone, against the time per step the target allows.
 
 Run::
 
-    python -m benchmarks.filter            # the table (~1 minute on 2 cores)
-    python -m benchmarks.filter --quick    # a smoke run (seconds)
-    python -m benchmarks.filter --device cuda --steps 100
+    python -m benchmarks.filter               # the table (about a minute on 2 cores)
+    python -m benchmarks.filter --quick       # a smoke run (seconds)
+    python -m benchmarks.filter --threads 2 --device cuda
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import time
 
 import numpy as np
 import torch
 
-from torchpf import ParticleFilter
+from benchmarks.baselines import NumpyParticleFilter
+from envs.grid import GridNavEnv
+from torchpf import ParticleFilter, resampling
 from torchpf.models import GaussianPrior, LinearGaussianDynamics, LinearGaussianObservation, StateSpaceModel
 
 PROCESS_SIGMA = 0.07
 OBS_SIGMA = 0.05
 STATE_DIM = 2
-TARGET_M_PER_S = 80.0  # issue 2: >= 80 M particle-updates/s at B = 1024 on the 2-core machine
-TARGET_VS_PFILTER = 50.0
-TARGET_VS_FLOOR = 0.5
-
-
-def simulate(steps: int, batch: int, seed: int = 0) -> np.ndarray:
-    """Observations ``[T, B, 2]`` (float32) of ``batch`` random walks."""
-    rng = np.random.default_rng(seed)
-    x = PROCESS_SIGMA * rng.standard_normal((batch, STATE_DIM))
-    obs = np.empty((steps, batch, STATE_DIM), dtype=np.float32)
-    for t in range(steps):
-        if t:
-            x = x + PROCESS_SIGMA * rng.standard_normal((batch, STATE_DIM))
-        obs[t] = x + OBS_SIGMA * rng.standard_normal((batch, STATE_DIM))
-    return obs
+TARGETS = {"linear": 80.0, "radar": 60.0}  # M particle-updates/s at B = 1024
 
 
 def _sync(device: str) -> None:
@@ -56,137 +47,236 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def _best(times: list[float]) -> float:
-    return min(times)
+def _best_time(fn, repeats: int, device: str, warmup: int = 1) -> float:
+    """The best of ``repeats`` timings of ``fn()`` in seconds (after ``warmup`` untimed calls)."""
+    for _ in range(warmup):
+        fn()
+    best = math.inf
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
 # ----------------------------------------------------------------------------------------------
-def bench_torchpf(obs: np.ndarray, n: int, device: str, compile_: bool, repeats: int) -> float:
-    """Particle-updates per second of torchpf (step + estimate per step)."""
-    model = StateSpaceModel(GaussianPrior(torch.zeros(STATE_DIM), PROCESS_SIGMA),
-                            LinearGaussianDynamics(STATE_DIM, PROCESS_SIGMA),
-                            LinearGaussianObservation(STATE_DIM, OBS_SIGMA)).to(device)
-    pf = ParticleFilter(model, num_particles=n, compile=compile_)
-    z = torch.as_tensor(obs, device=device)
+class Task:
+    """A model with simulated observations ``[T, B, 2]`` and controls ``[T, B, 2]`` (or ``None``)."""
+
+    def __init__(self, kind: str, steps: int, batch: int, device: str, seed: int = 0):
+        g = torch.Generator().manual_seed(seed)
+        self.kind = kind
+        if kind == "linear":
+            self.model = StateSpaceModel(GaussianPrior(torch.zeros(STATE_DIM), PROCESS_SIGMA),
+                                         LinearGaussianDynamics(STATE_DIM, PROCESS_SIGMA),
+                                         LinearGaussianObservation(STATE_DIM, OBS_SIGMA))
+            controls = None
+        else:
+            self.model = GridNavEnv(batch_size=[1]).state_space_model()
+            actions = torch.randint(self.model.displacements.shape[0], (steps, batch), generator=g)
+            controls = self.model.displacements[actions]
+        x = self.model.prior.sample((batch,), generator=g)
+        obs = []
+        for t in range(steps):
+            if t:
+                x = x + (0.0 if controls is None else controls[t]) + PROCESS_SIGMA * torch.randn(x.shape, generator=g)
+            obs.append(self.model.observation.sample(x, generator=g))
+        self.model = self.model.to(device)
+        self.observations = torch.stack(obs).to(device)
+        self.controls = None if controls is None else controls.to(device)
+        self.start = self.model.prior.mean.cpu().numpy()
+
+    def numpy_filter(self, n: int, rng: np.random.Generator) -> NumpyParticleFilter:
+        obs = self.model.observation
+        if self.kind == "linear":
+            return NumpyParticleFilter(n, self.start, PROCESS_SIGMA, rng, obs_sigma=OBS_SIGMA)
+        sigma = obs.scale().cpu().tolist()
+        return NumpyParticleFilter(n, self.start, PROCESS_SIGMA, rng, range_sigma=sigma[0], bearing_sigma=sigma[1],
+                                   site=obs.site.cpu().numpy())
+
+
+def torchpf_rate(task: Task, n: int, device: str, compile_: bool, repeats: int) -> float:
+    """Particle-updates per second of ``ParticleFilter.step`` + ``estimate`` over the task's sequence."""
+    pf = ParticleFilter(task.model, num_particles=n, compile=compile_)
+    z, u = task.observations, task.controls
     steps, batch = z.shape[0] - 1, z.shape[1]
-    gen = torch.Generator(device=device).manual_seed(0)
-    times = []
+
+    def run():
+        gen = torch.Generator(device=device).manual_seed(0)
+        state = pf.init((batch,), observation=z[0], generator=gen)
+        for t in range(1, steps + 1):
+            state = pf.step(state, z[t], None if u is None else u[t], generator=gen)
+            estimate = pf.estimate(state)
+        assert torch.isfinite(estimate).all()
+
     with torch.no_grad():
-        for _ in range(repeats + 1):  # the first pass warms up (allocator, compile)
-            state = pf.init((batch,), observation=z[0], generator=gen)
-            _sync(device)
-            t0 = time.perf_counter()
-            for t in range(1, steps + 1):
-                state = pf.step(state, z[t], generator=gen)
-                estimate = pf.estimate(state)
-            _sync(device)
-            times.append(time.perf_counter() - t0)
-    assert torch.isfinite(estimate).all()
-    return batch * n * steps / _best(times[1:])
+        return batch * n * steps / _best_time(run, repeats, device)
 
 
-def _numpy_filter(obs: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """The vectorised NumPy bootstrap filter over ``[B, N, D]``; returns the estimates ``[T, B, D]``."""
+def numpy_loop_rate(task: Task, n: int, repeats: int) -> float:
+    """The paper's way: one NumPy filter per track, a Python loop over tracks."""
+    z = task.observations.cpu().double().numpy()
+    u = None if task.controls is None else task.controls.cpu().double().numpy()
+    steps, batch = z.shape[0] - 1, z.shape[1]
+
+    def run():
+        rng = np.random.default_rng(0)
+        filters = [task.numpy_filter(n, rng) for _ in range(batch)]
+        for b, f in enumerate(filters):
+            f.reset(z[0, b])
+        zero = np.zeros(2)
+        for t in range(1, steps + 1):
+            for b, f in enumerate(filters):  # the per-track loop is the baseline being measured
+                f.step(zero if u is None else u[t, b], z[t, b])
+
+    return batch * n * steps / _best_time(run, repeats, "cpu", warmup=0)
+
+
+def numpy_vectorised_rate(task: Task, n: int, repeats: int) -> float:
+    """NumPy vectorised over ``[B, N, D]`` (linear task): log-weights, ESS trigger, systematic resampling
+    of the rows that need it through one flat ``searchsorted``."""
+    obs = task.observations.cpu().numpy()
     steps, batch, d = obs.shape
     f32 = np.float32
-    particles = (PROCESS_SIGMA * rng.standard_normal((batch, n, d), dtype=f32)).astype(f32)
-    log_w = np.full((batch, n), -np.log(n), dtype=f32)
     inv_two_var = f32(0.5 / OBS_SIGMA**2)
-    row = np.arange(batch)[:, None]
     slots = np.arange(n)
-    estimates = np.empty((steps, batch, d), dtype=f32)
-    for t in range(steps):
-        if t:
-            # resample the rows whose ESS fell below N/2 (systematic, one flat searchsorted)
-            w = np.exp(log_w)
-            need = np.nonzero(1.0 / np.sum(w * w, axis=1) < 0.5 * n)[0]
-            if need.size:
-                cdf = np.cumsum(w[need].astype(np.float64), axis=1)
-                cdf /= cdf[:, -1:]
-                cdf[:, -1] = 1.0
-                offs = np.arange(need.size)[:, None]
-                points = (slots + rng.random((need.size, 1))) / n + offs
-                idx = np.searchsorted((cdf + offs).ravel(), points.ravel(), side="right")
-                idx = np.minimum(idx.reshape(need.size, n) - offs * n, n - 1)
-                particles[need] = particles[need[:, None], idx]
-                log_w[need] = -np.log(n)
-            particles += PROCESS_SIGMA * rng.standard_normal((batch, n, d), dtype=f32)
-        resid = particles - obs[t][:, None, :]
-        log_w = log_w - inv_two_var * np.sum(resid * resid, axis=-1)
-        m = log_w.max(axis=1, keepdims=True)
-        log_w = log_w - (m + np.log(np.sum(np.exp(log_w - m), axis=1, keepdims=True)))
-        w = np.exp(log_w)
-        estimates[t] = np.einsum("bn,bnd->bd", w, particles)
-    del row
-    return estimates
+
+    def run():
+        rng = np.random.default_rng(0)
+        particles = (PROCESS_SIGMA * rng.standard_normal((batch, n, d), dtype=f32)).astype(f32)
+        log_w = np.full((batch, n), -np.log(n), dtype=f32)
+        for t in range(steps):
+            if t:
+                w = np.exp(log_w)
+                need = np.nonzero(1.0 / np.sum(w * w, axis=1) < 0.5 * n)[0]
+                if need.size:
+                    cdf = np.cumsum(w[need].astype(np.float64), axis=1)
+                    cdf /= cdf[:, -1:]
+                    cdf[:, -1] = 1.0
+                    offs = np.arange(need.size)[:, None]
+                    points = (slots + rng.random((need.size, 1))) / n + offs
+                    idx = np.searchsorted((cdf + offs).ravel(), points.ravel(), side="right")
+                    idx = np.minimum(idx.reshape(need.size, n) - offs * n, n - 1)
+                    particles[need] = particles[need[:, None], idx]
+                    log_w[need] = -np.log(n)
+                particles += PROCESS_SIGMA * rng.standard_normal((batch, n, d), dtype=f32)
+            resid = particles - obs[t][:, None, :]
+            log_w = log_w - inv_two_var * np.sum(resid * resid, axis=-1)
+            m = log_w.max(axis=1, keepdims=True)
+            log_w = log_w - (m + np.log(np.sum(np.exp(log_w - m), axis=1, keepdims=True)))
+            np.einsum("bn,bnd->bd", np.exp(log_w), particles)
+
+    return batch * n * (steps - 1) / _best_time(run, repeats, "cpu", warmup=0)
 
 
-def bench_numpy(obs: np.ndarray, n: int, repeats: int) -> float:
-    times = []
-    for r in range(repeats):
-        rng = np.random.default_rng(r)
-        t0 = time.perf_counter()
-        est = _numpy_filter(obs, n, rng)
-        times.append(time.perf_counter() - t0)
-    assert np.isfinite(est).all()
-    return obs.shape[1] * n * (obs.shape[0] - 1) / _best(times)
-
-
-def bench_pfilter(obs: np.ndarray, n: int, repeats: int) -> float | None:
+def pfilter_rate(task: Task, n: int, repeats: int) -> float | None:
+    """``pfilter.ParticleFilter`` (0.2.5), one per track in a Python loop (linear task), if installed."""
     try:
         import pfilter
     except ImportError:
         return None
+    obs = task.observations.cpu().numpy()
     steps, batch, d = obs.shape
-    times = []
-    for r in range(repeats):
-        np.random.seed(r)  # noqa: NPY002 (pfilter draws its noise from NumPy's global generator)
-        filters = [
-            pfilter.ParticleFilter(
-                prior_fn=lambda k: PROCESS_SIGMA * np.random.standard_normal((k, d)),  # noqa: NPY002
-                observe_fn=lambda x: x,
-                n_particles=n,
-                noise_fn=lambda x: pfilter.gaussian_noise(x, sigmas=[PROCESS_SIGMA] * d),
-                weight_fn=lambda x, y: pfilter.squared_error(x, y, sigma=OBS_SIGMA),
-                resample_fn=pfilter.systematic_resample,
-                n_eff_threshold=0.5,
-            )
-            for _ in range(batch)
-        ]
-        t0 = time.perf_counter()
+
+    def run():
+        np.random.seed(0)  # noqa: NPY002 (pfilter draws its noise from NumPy's global generator)
+        filters = [pfilter.ParticleFilter(
+            prior_fn=lambda k: PROCESS_SIGMA * np.random.standard_normal((k, d)),  # noqa: NPY002
+            observe_fn=lambda x: x, n_particles=n,
+            noise_fn=lambda x: pfilter.gaussian_noise(x, sigmas=[PROCESS_SIGMA] * d),
+            weight_fn=lambda x, y: pfilter.squared_error(x, y, sigma=OBS_SIGMA),
+            resample_fn=pfilter.systematic_resample, n_eff_threshold=0.5) for _ in range(batch)]
         for t in range(1, steps):
-            for b, f in enumerate(filters):  # the per-track loop is the baseline being measured
+            for b, f in enumerate(filters):
                 f.update(obs[t, b])
                 _ = f.mean_state
-        times.append(time.perf_counter() - t0)
-    return batch * n * (steps - 1) / _best(times)
+
+    return batch * n * (steps - 1) / _best_time(run, max(1, repeats - 1), "cpu", warmup=0)
 
 
-def bench_randn_floor(batch: int, n: int, device: str, repeats: int) -> float:
+def randn_floor_rate(batch: int, n: int, device: str, repeats: int) -> float:
     """2-D particle-updates per second if drawing the process noise were the only cost."""
     gen = torch.Generator(device=device).manual_seed(0)
-    out = []
-    for _ in range(repeats + 1):
-        _sync(device)
-        t0 = time.perf_counter()
-        for _ in range(20):
-            torch.randn((batch, STATE_DIM, n), generator=gen, device=device)
-        _sync(device)
-        out.append((time.perf_counter() - t0) / 20)
-    return batch * n / _best(out[1:])
+    return batch * n / _best_time(lambda: torch.randn((batch, STATE_DIM, n), generator=gen, device=device),
+                                  repeats * 5, device)
+
+
+# ----------------------------------------------------------------------------------------------
+def step_parts(task: Task, n: int, device: str, repeats: int) -> dict[str, float]:
+    """Seconds of each part of one step at the task's batch, every row resampled, each timed alone."""
+    pf = ParticleFilter(task.model, num_particles=n)
+    z, u = task.observations, task.controls
+    batch = z.shape[1]
+    gen = torch.Generator(device=device).manual_seed(0)
+    with torch.no_grad():
+        state = pf.init((batch,), observation=z[0], generator=gen)
+        state = pf.step(state, z[1], None if u is None else u[1], generator=gen)
+        control = None if u is None else u[2]
+        scheme = resampling.get_from_weights(pf.resampling)
+        ancestors = scheme(state.weights, gen)
+        cloud = state.particles.transpose(-1, -2)
+        moved = task.model.propagate(state.particles, control, generator=gen)
+        ll = task.model.log_likelihood(z[2], moved)
+
+        def weigh():
+            lw = state.log_weights + ll
+            lw = lw - torch.logsumexp(lw, -1, keepdim=True)
+            w = resampling.linear_weights(lw)
+            resampling.ess_from_weights(w)
+            (w.unsqueeze(-2) @ moved).squeeze(-2) / w.sum(-1, keepdim=True)
+
+        def t(fn):
+            return _best_time(fn, repeats * 3, device)
+
+        return {
+            "noise (torch.randn)": t(lambda: torch.randn((batch, STATE_DIM, n), generator=gen, device=device)),
+            "rest of the prediction": max(0.0, t(lambda: task.model.propagate(state.particles, control, generator=gen))
+                                          - t(lambda: torch.randn((batch, STATE_DIM, n), generator=gen,
+                                                                  device=device))),
+            "resampling: ancestors": t(lambda: scheme(state.weights, gen)),
+            "resampling: gather": t(lambda: cloud.gather(-1, ancestors.unsqueeze(-2).expand_as(cloud))),
+            "likelihood (the model's)": t(lambda: task.model.log_likelihood(z[2], moved)),
+            "normalise, ESS, estimate": t(weigh),
+        }
+
+
+def print_ceiling(name: str, rate: float, target: float, parts: dict[str, float], batch: int, n: int) -> None:
+    budget = batch * n / (target * 1e6)
+    total = sum(parts.values())
+    print(f"  ceiling of '{name}': {target:.0f} M/s at B={batch} allows {budget * 1e3:.2f} ms per step; "
+          f"measured {batch * n / rate * 1e3:.2f} ms. Its parts, each timed alone:")
+    for part, seconds in parts.items():
+        print(f"    {part:28s} {seconds * 1e3:7.2f} ms")
+    print(f"    {'sum of the parts':28s} {total * 1e3:7.2f} ms -> at most {batch * n / total / 1e6:.1f} M/s "
+          f"without removing work (the noise alone: {batch * n / parts['noise (torch.randn)'] / 1e6:.0f} M/s)")
+
+
+def first_touch_cost(batch: int, n: int, device: str) -> tuple[float, float]:
+    """Seconds to write a fresh state's tensors (``[B, N, D + 2]`` float32) into new memory, and into
+    memory already mapped: the difference is the page faults every step's fresh state pays."""
+    numel = batch * n * (STATE_DIM + 2)
+    keep = torch.empty(numel, device=device)
+
+    def fresh():
+        torch.empty(numel, device=device).fill_(1.0)
+
+    return _best_time(fresh, 3, device), _best_time(lambda: keep.fill_(1.0), 3, device)
 
 
 # ----------------------------------------------------------------------------------------------
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=50, help="filter steps per timed run (default 50)")
+    parser.add_argument("--steps", type=int, default=30, help="filter steps per timed run (default 30)")
     parser.add_argument("--particles", type=int, default=500)
+    parser.add_argument("--big-batch", type=int, default=65536, help="the large batch of the scaling target")
     parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
-    parser.add_argument("--compile", action="store_true", help="torch.compile the filter (opt-in)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the filter's weighting (opt-in)")
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats; the best is reported")
-    parser.add_argument("--pfilter-tracks", type=int, default=16, help="B for the pfilter loop")
+    parser.add_argument("--loop-tracks", type=int, default=16, help="tracks of the per-track loop baselines")
     parser.add_argument("--threads", type=int, default=None,
-                        help="torch intra-op threads (default: torch's own; 1 is steadier on a loaded machine)")
+                        help="torch intra-op threads (default: torch's own, which OMP_NUM_THREADS sets)")
     parser.add_argument("--quick", action="store_true", help="tiny smoke run")
     args = parser.parse_args(argv)
     if args.threads is not None:
@@ -195,47 +285,67 @@ def main(argv=None) -> dict:
         torch.set_num_threads(args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: no CUDA device is available")
-    if args.steps <= 0 or args.particles <= 0 or args.repeats <= 0:
-        parser.error("--steps, --particles and --repeats must be positive")
-    batches = (256, 1024)
-    steps, repeats, pf_tracks, numpy_batches = args.steps, args.repeats, args.pfilter_tracks, (256, 1024)
+    if min(args.steps, args.particles, args.repeats, args.loop_tracks, args.big_batch) <= 0:
+        parser.error("--steps, --particles, --repeats, --loop-tracks and --big-batch must be positive")
+    n, steps, repeats, loop_tracks, big = args.particles, args.steps, args.repeats, args.loop_tracks, args.big_batch
+    batches, big_steps = (256, 1024), 3
     if args.quick:
-        batches, steps, repeats, pf_tracks, numpy_batches = (16, 64), 4, 1, 2, (16,)
-    n = args.particles
-    print(f"torchpf filter benchmark: N={n}, D={STATE_DIM}, {steps} steps, best of {repeats}, "
-          f"device={args.device}, torch threads={torch.get_num_threads()}, compile={args.compile}")
-    obs = {b: simulate(steps + 1, b, seed=b) for b in set(batches) | set(numpy_batches) | {pf_tracks}}
-    rows = []
-    results = {}
-    for b in batches:
-        t0 = time.perf_counter()
-        results[("torchpf", b)] = bench_torchpf(obs[b], n, args.device, args.compile, repeats)
-        rows.append((f"torchpf float32 B={b}", results[("torchpf", b)], time.perf_counter() - t0))
-    for b in numpy_batches:
-        t0 = time.perf_counter()
-        results[("numpy", b)] = bench_numpy(obs[b], n, repeats)
-        rows.append((f"numpy vectorised B={b}", results[("numpy", b)], time.perf_counter() - t0))
-    t0 = time.perf_counter()
-    results["pfilter"] = bench_pfilter(obs[pf_tracks], n, max(1, repeats - 1))
-    if results["pfilter"] is not None:
-        rows.append((f"pfilter loop B={pf_tracks}", results["pfilter"], time.perf_counter() - t0))
-    t0 = time.perf_counter()
-    results["floor"] = bench_randn_floor(batches[-1], n, args.device, repeats)
-    rows.append((f"torch.randn floor B={batches[-1]}", results["floor"], time.perf_counter() - t0))
+        batches, steps, repeats, loop_tracks, big, big_steps = (16, 64), 4, 1, 2, 256, 2
+    ref = batches[-1]
+    load = os.getloadavg()
+    print(f"torchpf filter benchmark: N={n}, D={STATE_DIM}, {steps} steps, best of {repeats}, device={args.device}, "
+          f"torch threads={torch.get_num_threads()}, compile={args.compile}, load average {load[0]:.2f}")
 
-    top = results[("torchpf", batches[-1])]
-    print(f"\n{'implementation':28s} {'M particle-updates/s':>21s} {'torchpf B=' + str(batches[-1]) + ' / this':>20s}")
-    for name, rate, _ in rows:
-        print(f"{name:28s} {rate / 1e6:21.1f} {top / rate:20.2f}x")
-    print("\ntargets (issue 2, 2-core CPU):")
-    checks = [(f">= {TARGET_M_PER_S:.0f} M/s at B={batches[-1]}", top / 1e6, TARGET_M_PER_S)]
-    if results["pfilter"] is not None:
-        checks.append((f">= {TARGET_VS_PFILTER:.0f}x pfilter", top / results["pfilter"], TARGET_VS_PFILTER))
-    checks.append((">= half the randn floor", top / results["floor"], TARGET_VS_FLOOR))
-    for name, value, target in checks:
-        print(f"  {name:28s} {value:10.2f}   {'met' if value >= target else 'NOT met'}")
-    print("(timings on a shared machine are noisy; the best of the repeats is reported)")
-    return results
+    rates, rows = {}, []
+    for kind in ("linear", "radar"):
+        for b in batches:
+            rates[kind, b] = torchpf_rate(Task(kind, steps + 1, b, args.device), n, args.device, args.compile, repeats)
+            rows.append((f"torchpf {kind} B={b}", rates[kind, b]))
+        rates[kind, "loop"] = numpy_loop_rate(Task(kind, steps + 1, loop_tracks, "cpu"), n, repeats)
+        rows.append((f"NumPy, one filter per track ({kind})", rates[kind, "loop"]))
+    rates["big"] = torchpf_rate(Task("linear", big_steps + 1, big, args.device), n, args.device, args.compile, 1)
+    rows.append((f"torchpf linear B={big}", rates["big"]))
+    rates["vectorised"] = numpy_vectorised_rate(Task("linear", steps + 1, ref, "cpu"), n, repeats)
+    rows.append((f"NumPy vectorised [B, N, D] B={ref}", rates["vectorised"]))
+    pfilter = pfilter_rate(Task("linear", steps + 1, loop_tracks, "cpu"), n, repeats)
+    if pfilter is not None:
+        rows.append((f"pfilter, one per track B={loop_tracks}", pfilter))
+    rates["floor"] = randn_floor_rate(ref, n, args.device, repeats)
+    rows.append((f"torch.randn floor B={ref}", rates["floor"]))
+
+    top = rates["linear", ref]
+    print(f"\n{'implementation':40s} {'M particle-updates/s':>21s} {f'torchpf linear B={ref} / this':>29s}")
+    for name, rate in rows:
+        print(f"{name:40s} {rate / 1e6:21.1f} {top / rate:28.2f}x")
+
+    print("\ntargets (each beside its baseline, the paper's way: one NumPy filter per track, measured above):")
+    missed = []
+    for kind, target in TARGETS.items():
+        rate, base = rates[kind, ref] / 1e6, rates[kind, "loop"] / 1e6
+        met = rate >= target
+        print(f"  {kind} B={ref}: {rate:6.1f} M/s, target >= {target:.0f}: {'met' if met else 'NOT met'} "
+              f"(NumPy per track {base:.1f} M/s, {rate / base:.1f}x)")
+        if not met:
+            missed.append(kind)
+    scale = rates["big"] / rates["linear", ref]
+    print(f"  per particle at B={big} vs B={ref}: {scale:.2f}, target >= 1.00: {'met' if scale >= 1.0 else 'NOT met'} "
+          f"({rates['big'] / 1e6:.1f} against {rates['linear', ref] / 1e6:.1f} M/s)")
+
+    for kind in missed:
+        parts = step_parts(Task(kind, 4, ref, args.device), n, args.device, repeats)
+        print_ceiling(f"{kind} B={ref}", rates[kind, ref], TARGETS[kind], parts, ref, n)
+    if scale < 1.0:
+        fresh, mapped = first_touch_cost(big, n, args.device)
+        per_step = big * n / rates["big"]
+        print(f"  ceiling of the scaling target: a step at B={big} returns a new state of "
+              f"{big * n * 16 / 2**20:.0f} MiB (particles, log-weights, weights); writing it into fresh memory takes "
+              f"{fresh * 1e3:.0f} ms against {mapped * 1e3:.0f} ms into memory already mapped: "
+              f"{(fresh - mapped) * 1e3:.0f} ms of page faults per step, {(fresh - mapped) / per_step:.0%} of the "
+              f"{per_step * 1e3:.0f} ms step")
+    load = os.getloadavg()
+    print(f"(load average at the end {load[0]:.2f}; timings on a shared machine are noisy: the best repeat is "
+          "reported)")
+    return rates
 
 
 if __name__ == "__main__":

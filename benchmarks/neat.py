@@ -1,5 +1,5 @@
 """Seconds per NEAT generation: the batched evaluator of trainers/neat.py against neat-python's own
-per-genome ``FeedForwardNetwork.activate`` driving one car at a time (issue 6, SPEC "Speed baselines").
+per-genome ``FeedForwardNetwork.activate`` driving one car at a time.
 
 Both sides evaluate the SAME genomes on the same track and physics (``envs.car.CarEnv``, 500 steps at
 most, the paper's 5 radars): the baseline steps a batch-1 ``CarEnv`` once per genome, as a user
@@ -7,27 +7,45 @@ replacing the tutorial's loop would; ours runs the whole population in one ``Car
 ``P * K``. The genomes come from a few evolved generations (so cars drive for a while instead of
 crashing at once); mean episode length is printed next to the times. Then a population of 1000.
 
-    python -m benchmarks.neat                 # default, under ~2 minutes on 2 cores
+Last, many seeds in one batch: the paper's NEAT run (``--filter pf --generations 20 --episodes-per-genome 1
+--angle-noise 20 --distance-noise 50``) for one seed and for ten seeds side by side (``--seeds 1 ... 10``),
+each a fresh ``python -m trainers.neat`` process with one thread; target: ten seeds in at most 3x the wall
+time of one. The machine's load average is printed beside it (other jobs on the cores slow both runs).
+
+    python -m benchmarks.neat                 # default, about 2 minutes on 2 cores, then the seeds part
     python -m benchmarks.neat --filter pf     # with the per-radar particle filter on both sides
+    python -m benchmarks.neat --parts seeds   # only the seeds part (the paper run: minutes)
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import neat
 import torch
 
 import configs
-from trainers import neat as tn
+from trainers import neat_batch as nb
+from trainers.neat_state import load_config
+
+PAPER_RUN = ["--filter", "pf", "--generations", "20", "--episodes-per-genome", "1", "--angle-noise", "20",
+             "--distance-noise", "50"]
+SEEDS_TARGET = 3.0  # ten seeds side by side in at most this many times the wall time of one
 
 
 def baseline_generation(genomes, config, filter_name, noise, max_steps, seed) -> tuple[float, torch.Tensor]:
     """neat-python's way: one genome at a time, ``activate`` per step, a batch-1 env."""
     scale = configs.load("car")["radar"]["input_scale"]
-    env = tn.make_env(1, filter_name, "default", noise[0], noise[1], max_steps, "radar", "cpu")
+    env = nb.make_env(1, filter_name, "default", noise[0], noise[1], max_steps, "radar", "cpu")
     from torchrl.envs.utils import step_mdp
 
     returns = torch.zeros(len(genomes), dtype=torch.float64)
@@ -35,7 +53,7 @@ def baseline_generation(genomes, config, filter_name, noise, max_steps, seed) ->
     start = time.perf_counter()
     for p, (_, genome) in enumerate(genomes):
         net = neat.nn.FeedForwardNetwork.create(genome, config)
-        tn.seed_env(env, seed + p)
+        nb.seed_env(env, seed + p)
         td = env.reset()
         for _ in range(max_steps):
             outputs = net.activate((td["observation"][0] / scale).tolist())
@@ -54,8 +72,8 @@ def step_seconds(batch, filter_name, noise, max_steps, steps=100) -> float:
     """Seconds per ``env.step`` + ``step_mdp`` of a batch-``batch`` env (random actions)."""
     from torchrl.envs.utils import step_mdp
 
-    env = tn.make_env(batch, filter_name, "default", noise[0], noise[1], max_steps, "radar", "cpu")
-    tn.seed_env(env, 0)
+    env = nb.make_env(batch, filter_name, "default", noise[0], noise[1], max_steps, "radar", "cpu")
+    nb.seed_env(env, 0)
     td = env.reset()
     start = time.perf_counter()
     for _ in range(steps):
@@ -66,24 +84,65 @@ def step_seconds(batch, filter_name, noise, max_steps, steps=100) -> float:
 
 def batched_generation(genomes, config, filter_name, noise, episodes, max_steps, seed, dtype=torch.float64):
     scale = configs.load("car")["radar"]["input_scale"]
-    evaluator = tn.PopulationEvaluator(filter_name, "default", noise[0], noise[1], episodes, max_steps, scale,
-                                       dtype=dtype)
+    evaluator = nb.Evaluator(filter_name, "default", noise[0], noise[1], episodes, max_steps, scale, dtype=dtype)
     evaluator.env(len(genomes) * episodes)  # build the env outside the timing (done once per run)
     start = time.perf_counter()
-    returns, _ = evaluator.returns(genomes, config, seed)
+    [(returns, _)] = evaluator.returns([[g for _, g in genomes]], config, [seed])
     return time.perf_counter() - start, returns
 
 
 def evolved_population(pop_size, generations, filter_name, noise, max_steps, seed):
-    config, _ = tn.load_config()
+    config = load_config()
     config.pop_size = pop_size
     torch.manual_seed(seed)
     population = neat.Population(config, seed=seed)
     scale = configs.load("car")["radar"]["input_scale"]
-    evaluator = tn.PopulationEvaluator(filter_name, "default", noise[0], noise[1], 1, max_steps, scale)
+    evaluator = nb.Evaluator(filter_name, "default", noise[0], noise[1], 1, max_steps, scale)
+
+    def fitness(genomes, config):
+        [(returns, _)] = evaluator.returns([[g for _, g in genomes]], config, [int(torch.randint(2**31 - 1, ()))])
+        for (_, genome), r in zip(genomes, returns.mean(1).tolist()):
+            genome.fitness = r
+
     if generations:
-        population.run(evaluator, generations)
+        population.run(fitness, generations)
     return list(population.population.items()), config
+
+
+def timed_run(flags: list[str], out: Path) -> dict:
+    """``python -m trainers.neat`` in a fresh process with one thread: its wall and CPU seconds, and the
+    evolution's own wall time (``wall_s`` of its metrics, the same for every seed of a run side by side)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "trainers.neat", *PAPER_RUN, *flags, "--threads", "1", "--quiet",
+                    "--out", str(out)], check=True, env=os.environ | {"OMP_NUM_THREADS": "1"},
+                   cwd=Path(__file__).resolve().parents[1])
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    metrics = [json.loads(p.read_text()) for p in sorted(out.rglob("metrics.json"))]
+    return {"wall": wall, "cpu": after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime,
+            "evolution": metrics[0]["wall_s"], "runs": len(metrics)}
+
+
+def seeds_part(num_seeds: int) -> None:
+    """The paper's NEAT run for one seed, then for ``num_seeds`` side by side; the ratio against the target."""
+    seeds = [str(k) for k in range(1, num_seeds + 1)]
+    print(f"\nthe paper's NEAT run ({' '.join(PAPER_RUN)}), one thread; load average before: "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    with tempfile.TemporaryDirectory() as tmp:
+        one = timed_run(["--seed", "1"], Path(tmp) / "one")
+        many = timed_run(["--seeds", *seeds], Path(tmp) / "many")
+    assert many["runs"] == num_seeds
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(f"{'':<34} {'wall s':>9} {'CPU s':>9} {'evolution s':>12}")
+    print(f"{'--seed 1':<34} {one['wall']:9.1f} {one['cpu']:9.1f} {one['evolution']:12.1f}")
+    print(f"{f'--seeds 1 ... {num_seeds} (side by side)':<34} {many['wall']:9.1f} {many['cpu']:9.1f} "
+          f"{many['evolution']:12.1f}")
+    ratio = many["wall"] / one["wall"]
+    print(f"ratio, {num_seeds} seeds / 1: wall {ratio:.2f}x, CPU {many['cpu'] / one['cpu']:.2f}x, evolution "
+          f"{many['evolution'] / one['evolution']:.2f}x; {num_seeds} runs one after the other: {num_seeds}x")
+    print(f"target: {num_seeds} seeds in at most {SEEDS_TARGET:g}x the wall time of one: "
+          f"{'met' if ratio <= SEEDS_TARGET else 'not met'} ({ratio:.2f}x)")
 
 
 def main(argv=None) -> None:
@@ -95,9 +154,20 @@ def main(argv=None) -> None:
     p.add_argument("--big-pop", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads for both sides (0: torch's default)")
+    p.add_argument("--parts", nargs="+", choices=["generation", "seeds"], default=["generation", "seeds"],
+                   help="generation: one generation against neat-python's loop; seeds: many seeds in one batch")
+    p.add_argument("--num-seeds", type=int, default=10, help="seeds side by side in the seeds part")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if "generation" in args.parts:
+        generation_part(args)
+    if "seeds" in args.parts:
+        seeds_part(args.num_seeds)
+
+
+def generation_part(args) -> None:
+    """One generation of 30 evolved genomes against neat-python's loop; then a population of ``--big-pop``."""
     noise = (args.angle_noise, args.distance_noise)
     max_steps = configs.load("car")["car"]["max_steps"]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; filter {args.filter}, "

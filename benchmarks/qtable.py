@@ -3,7 +3,7 @@
     python -m benchmarks.qtable                       # pf and none, radar model, 500 particles
     python -m benchmarks.qtable --filters pf --batched-episodes 5000 --sequential-episodes 40
 
-The batched side is :func:`trainers.qtable.train` itself (``num_envs`` episodes at once, the TorchRL env
+The batched side is :func:`trainers.qtable.main` itself (``num_envs`` episodes at once, the TorchRL env
 with the filter transform). The baseline is the paper's loop made fair: one episode at a time, one env
 in NumPy, one NumPy particle filter vectorised over its particles (no Python loop over particles), the
 same Q-table update one transition at a time. Both run with epsilon fixed at 1 (the start of a run:
@@ -21,10 +21,10 @@ import argparse
 import math
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
+from benchmarks.baselines import NumpyParticleFilter
 from envs.grid import GridNavEnv
 from trainers import qtable
 
@@ -79,45 +79,11 @@ class NumpyGrid:
         return reward, terminated, (not terminated) and self.steps >= self.max_steps
 
 
-class NumpyPF:
-    """A bootstrap PF over ``[N, 2]`` particles for the radar model, NumPy vectorised over particles."""
-
-    def __init__(self, env: NumpyGrid, n: int, rng: np.random.Generator):
-        self.env, self.n, self.rng = env, n, rng
-
-    def reset(self, z):
-        e = self.env
-        self.p = e.start + e.sp * self.rng.standard_normal((self.n, 2))
-        self.lw = np.full(self.n, -math.log(self.n))
-        return self.update(z)
-
-    def update(self, z):
-        e = self.env
-        rng_ = np.hypot(self.p[:, 0], self.p[:, 1])
-        bear = np.arctan2(self.p[:, 1], self.p[:, 0])
-        db = np.remainder(z[1] - bear + math.pi, 2 * math.pi) - math.pi
-        lw = self.lw - 0.5 * (((z[0] - rng_) / e.sr) ** 2 + (db / e.sb) ** 2)
-        m = lw.max()
-        lw = lw - (m + math.log(np.exp(lw - m).sum()))
-        self.lw = lw
-        w = np.exp(lw)
-        return w @ self.p
-
-    def step(self, u, z):
-        w = np.exp(self.lw)
-        if 1.0 / (w @ w) < 0.5 * self.n:  # systematic resampling
-            c = np.cumsum(w)
-            idx = np.searchsorted(c, (self.rng.random() + np.arange(self.n)) / self.n).clip(max=self.n - 1)
-            self.p, self.lw = self.p[idx], np.full(self.n, -math.log(self.n))
-        self.p = self.p + u + self.env.sp * self.rng.standard_normal((self.n, 2))
-        return self.update(z)
-
-
 def sequential(cfg: dict, episodes: int, use_pf: bool, seed: int = 0) -> tuple[float, int]:
     """The paper's way: ``episodes`` episodes one at a time; returns (seconds, env steps)."""
     rng = np.random.default_rng(seed)
     env = NumpyGrid(GridNavEnv(batch_size=[1], **cfg["env"]), rng)
-    pf = NumpyPF(env, cfg["num_particles"], rng)
+    pf = NumpyParticleFilter(cfg["num_particles"], env.start, env.sp, rng, range_sigma=env.sr, bearing_sigma=env.sb)
     g, lo, hi = cfg["grid_points"], env.lo, env.hi
     q = np.zeros((g, g, len(env.disp)))
     alpha, gamma, steps = cfg["alpha"], cfg["gamma"], 0
@@ -147,7 +113,7 @@ def per_particle_cost(n_big: int, cfg: dict) -> float:
     rng = np.random.default_rng(1)
     env = NumpyGrid(GridNavEnv(batch_size=[1], **cfg["env"]), rng)
     env.reset()
-    pf = NumpyPF(env, n_big, rng)
+    pf = NumpyParticleFilter(n_big, env.start, env.sp, rng, range_sigma=env.sr, bearing_sigma=env.sb)
     radar, _ = env.observe()
     pf.reset(radar)
     t0, reps = time.perf_counter(), 20
@@ -157,7 +123,7 @@ def per_particle_cost(n_big: int, cfg: dict) -> float:
 
 
 def main(argv=None):
-    d = qtable.default_config()
+    d = qtable.training_defaults()
     p = argparse.ArgumentParser(prog="python -m benchmarks.qtable", description=__doc__.split("\n\n")[0])
     p.add_argument("--filters", nargs="+", choices=("none", "pf"), default=["pf", "none"])
     p.add_argument("--batched-episodes", type=int, default=3000, help="episodes of the batched trainer")
@@ -174,7 +140,11 @@ def main(argv=None):
                "num_particles": args.num_particles, "epsilon_start": 1.0, "epsilon_end": 1.0, "eval_episodes": 10,
                "threads": args.threads, "checkpoint_every": 10**9}
         with tempfile.TemporaryDirectory() as tmp:
-            m = qtable.train(cfg, Path(tmp), progress=False)
+            m = qtable.main(["--filter", flt, "--episodes", str(args.batched_episodes), "--num-envs",
+                             str(args.num_envs), "--num-particles", str(args.num_particles), "--epsilon-start", "1",
+                             "--epsilon-end", "1",
+                             "--eval-episodes", "10", "--threads", str(args.threads), "--checkpoint-every", str(10**9),
+                             "--no-figures", "--quiet", "--out", tmp])
         b_eps, b_sps = m["episodes_per_s"], m["env_steps_per_s"]
         secs, steps = sequential(cfg, args.sequential_episodes, flt == "pf")
         s_eps, s_sps = args.sequential_episodes / secs, steps / secs

@@ -29,11 +29,15 @@ Progress comes from one of two sources.
   everywhere, 0 just ahead of the start line and ``length`` just behind it, so a car's progress keeps
   growing over laps (the env counts the laps). A road with a dead-end branch is fine.
 
-Ray casting (:meth:`Track.cast`) is sphere tracing on integer ray lengths: at length ``L`` the ray's
-pixel has border distance ``D``, so no border pixel can be met before ``L + D - sqrt(2)``; the ray
-jumps by ``max(1, floor(D - sqrt 2))``. Every length it skips is one the tutorial's pixel-by-pixel
-march (length 0, 1, 2, ... until the pixel at ``floor(origin + L dir)`` is border, or ``max_length``)
-would have passed too, so both return the same integer distance (tests compare them).
+Ray casting (:meth:`Track.cast`) returns what the tutorial's pixel-by-pixel march returns (length 0, 1,
+2, ... until the pixel at ``floor(origin + L dir)`` is border, or ``max_length``), for every ray at once.
+A cast of few rays (the car env's own, at a population's batch size) tests every integer length of every
+ray in one pass. A large cast sphere-traces: at length ``L`` the ray's pixel has border distance ``D``, so
+no border pixel can be met before ``L + D - sqrt(2)``; the ray jumps by ``max(1, floor(D - sqrt 2))``
+(a per-pixel step table), then, near walls where that creeps, tests a window of lengths per jump; the
+rays still marching are compacted as they finish. Every length skipped is one the march would have
+passed too, so all ways return the same distance (tests compare them). The step table is padded by more
+than a ray's reach, so a ray never needs clamping to the map; a ray from off the map returns 0.
 
 Built-in tracks (``Track.builtin(name, seed=None, width=None)``, names in ``configs/car.yaml``) are
 polar curves with a few harmonics, placed so the start lies on the centre line heading along it and
@@ -82,6 +86,7 @@ import configs
 
 SQRT2 = math.sqrt(2.0)
 _STEP_MARGIN = SQRT2 + 1e-4  # the sphere-tracing bound D - sqrt(2), with a hair of float slack
+_RAY_SLACK = 2  # px the padded step table reaches beyond max_length (no ray looks further)
 CACHE_VERSION = 1  # bump when what a cache entry holds, or how it is built, changes
 
 
@@ -157,6 +162,23 @@ def _nearest_arc(samples: np.ndarray, arc: np.ndarray, radius: float, height: in
     return d2min.reshape(height, width), arc_field.reshape(height, width)
 
 
+@functools.lru_cache(maxsize=32)
+def _window(width: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    return torch.arange(width, dtype=dtype, device=device)
+
+
+@functools.lru_cache(maxsize=8)
+def _dense_lengths(lengths: int, max_length: float, dtype: torch.dtype, device: torch.device):
+    """``(0 .. lengths as dtype, uint8 255 .. 255 0, 0 .. lengths - 1 then max_length)``: the lengths a dense
+    cast tests, one past the last, a mask that puts a border there, and the distance each index returns."""
+    length = torch.arange(lengths + 1, dtype=dtype, device=device)
+    stop = torch.full((lengths + 1,), 255, dtype=torch.uint8, device=device)
+    stop[-1] = 0
+    values = length.clone()
+    values[-1] = max_length
+    return length, stop, values
+
+
 # ----------------------------------------------------------------------------------------------
 # The track
 # ----------------------------------------------------------------------------------------------
@@ -177,8 +199,12 @@ class Track:
         source: the file the raster came from, named in errors.
     """
 
-    sphere_iterations = 10  # sphere-tracing jumps before the dense tail (a speed knob, not a result)
-    dense_chunk = 32        # integer lengths tested at once per remaining ray in the tail
+    # speed knobs of the ray cast (see the module docstring); the results do not depend on them
+    dense_limit = 2**17     # casts of at most this many (ray, length) pairs test every length at once
+    sphere_jumps = 6        # plain sphere-tracing jumps before the windows
+    window = 16             # integer lengths tested per jump after that
+    window_budget = 2**14   # ... or more, up to this many (ray, length) pairs per jump
+    compact_below = 0.75    # drop the finished rays once fewer than this fraction are still marching
 
     def __init__(self, border, centerline, start, start_heading: float = 0.0, name: str = "track",
                  checkpoint_spacing: float | None = None, arc_radius: float | None = None,
@@ -197,6 +223,7 @@ class Track:
         self.start_heading = _heading(start_heading)
         self.distance_cap = float(cfg["map"]["distance_cap"])
         self.field = border_distance_field(self.border, self.distance_cap)
+        self._build_ray_table()
         self.start_line = None
         if centerline is None:
             self._check_pose()
@@ -219,6 +246,7 @@ class Track:
             _, self.arc_field = _nearest_arc(pts[::sub] / cell, arc[::sub], radius / cell + SQRT2, hc, wc)
         self.centerline = torch.as_tensor(pts, dtype=torch.float32)
         self.arc = torch.as_tensor(arc, dtype=torch.float32)
+        self._build_arc_table()
 
         step = float(cfg["track"]["checkpoint_spacing"] if checkpoint_spacing is None else checkpoint_spacing)
         if not step > 0:
@@ -293,6 +321,72 @@ class Track:
         val = self.arc_field.reshape(-1)[flat]
         return torch.where(inside, val, torch.full_like(val, float("nan")))
 
+    # -- lookup tables of the ray cast and of the car env's step ------------------------------------
+    def _build_ray_table(self, reach: float | None = None) -> None:
+        """The sphere-tracing step of every pixel, ``0`` on border pixels (uint8), padded with border by more
+        than ``reach`` px (default: the radars' max length): pixel ``(i, j)`` (column, row; each ``>= -pad``)
+        is element ``i + j * row + origin``."""
+        reach = float(_cfg()["radar"]["max_length"] if reach is None else reach)
+        pad = int(math.ceil(reach)) + _RAY_SLACK
+        step = torch.where(self.field > 0, (self.field - _STEP_MARGIN).floor().clamp_(1.0, 255.0),
+                           torch.zeros_like(self.field)).to(torch.uint8)
+        table = torch.nn.functional.pad(step, (pad - 1,) * 4, value=0)  # the field has a 1 px ring already
+        row = self.width + 2 * pad
+        self._ray_steps, self._ray_row, self._ray_origin = table.reshape(-1), row, pad * row + pad
+
+    def _build_arc_table(self) -> None:
+        """``arc_at`` of every pixel (float32, NaN off the road and on a 1 px ring round the map): pixel
+        ``(i, j)`` (each ``>= -1``) is element ``i + j * (W + 2) + W + 3``."""
+        cell = self.arc_cell
+        rows = torch.arange(self.height).div(cell, rounding_mode="floor").clamp_max(self.arc_field.shape[0] - 1)
+        cols = torch.arange(self.width).div(cell, rounding_mode="floor").clamp_max(self.arc_field.shape[1] - 1)
+        arc = self.arc_field.to(torch.float32)[rows[:, None], cols[None, :]]
+        self._arc_pixels = torch.nn.functional.pad(arc, (1, 1, 1, 1), value=float("nan")).reshape(-1)
+
+    def _ray_table(self, max_length: float) -> Tensor:
+        """The step table, padded for rays of ``max_length`` px."""
+        if math.ceil(max_length) + _RAY_SLACK > (self._ray_row - self.width) // 2:
+            device = self._ray_steps.device
+            self._build_ray_table(max_length)
+            self._ray_steps = self._ray_steps.to(device)
+        return self._ray_steps
+
+    @staticmethod
+    def _lookup(table: Tensor, cells: Tensor, row: int, origin: int) -> Tensor:
+        """``table`` at pixels ``cells [2, *S]`` (floored (x, y) planes, float): ``[*S]``.
+
+        The flat index is formed in ``cells``' float dtype, exact below ``2**24`` (float32) elements."""
+        x, y = cells.unbind(0)
+        if cells.dtype == torch.float32 and table.numel() >= 2**24:
+            x, y = x.long(), y.long()
+        flat = torch.add(x, y, alpha=row).add_(origin)
+        return table.index_select(0, flat.reshape(-1).int() if flat.is_floating_point() else flat.reshape(-1)
+                                  ).reshape(flat.shape)
+
+    def probe(self, points: Tensor, angles: Tensor, max_length: float | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """What a car senses at once: the step table at ``points [2, *S, K]`` ((x, y) planes; point 0 of
+        each row is the car's centre), the ``arc_at`` of each centre ``[*S]`` and the :meth:`cast`
+        distances ``[*S, R]`` of rays from the centre at ``angles [*S, R]`` (radians).
+
+        Returns ``(free [*S, K] uint8: 0 where the point's pixel is border or off the map, arc, distances)``.
+        """
+        max_length = float(_cfg()["radar"]["max_length"] if max_length is None else max_length)
+        steps = self._ray_table(max_length)
+        # off the map every point is on the border ring: its pixel is border, as it is beyond the ring
+        pts = points.clamp(*self._map_box(points))
+        cells = pts.floor()
+        free = self._lookup(steps, cells, self._ray_row, self._ray_origin)
+        arc = self._lookup(self._arc_pixels, cells[:, ..., 0], self.width + 2, self.width + 3)
+        direction = torch.stack([angles.cos(), angles.sin().neg_()])
+        lengths = self._march(pts[:, ..., :1], direction, max_length, free[..., :1])
+        return free, arc, lengths
+
+    def _map_box(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        """``[-1, W] x [-1, H]`` as (low, high) ``[2, 1, ...]`` for ``like [2, ...]``: the map and its ring."""
+        box = torch.tensor([[-1.0, -1.0], [float(self.width), float(self.height)]], dtype=like.dtype,
+                           device=like.device).reshape(2, 2, *[1] * (like.dim() - 1))
+        return box[0], box[1]
+
     def cast(self, x: Tensor, y: Tensor, angle: Tensor, max_length: float | None = None) -> Tensor:
         """Integer distance (px, as ``x``'s float dtype) to the first border pixel along each ray.
 
@@ -302,44 +396,68 @@ class Track:
         max_length = float(_cfg()["radar"]["max_length"] if max_length is None else max_length)
         x, y, angle = torch.broadcast_tensors(x, y, angle)
         shape = x.shape
-        flat_field = self.field.reshape(-1)
-        ox, oy, a = x.reshape(-1), y.reshape(-1), angle.reshape(-1)
-        dx, dy = a.cos(), -a.sin()
-        length = torch.zeros_like(ox)
-        out = torch.empty_like(ox)
-        ids = torch.arange(ox.numel(), device=ox.device)
-        wp, hp = self.width + 1, self.height + 1
+        origin = torch.stack([x.reshape(-1), y.reshape(-1)])
+        origin = origin.clamp_(*self._map_box(origin))
+        a = angle.reshape(-1)
+        direction = torch.stack([a.cos(), a.sin().neg_()])
+        return self._march(origin, direction, max_length).reshape(shape)
 
-        def depth(lengths, ox, oy, dx, dy):
-            ix = ((ox + lengths * dx).floor() + 1.0).clamp_(0, wp)
-            iy = ((oy + lengths * dy).floor() + 1.0).clamp_(0, hp)
-            return flat_field[(iy * (wp + 1) + ix).long()]
+    def _march(self, origin: Tensor, direction: Tensor, max_length: float, first: Tensor | None = None) -> Tensor:
+        """Distances ``[*S]`` of rays from ``origin [2, *S]`` (clamped to ``[-1, W] x [-1, H]``, broadcast)
+        along unit ``direction [2, *S]``. ``first``: the step table at the origins, if known."""
+        steps = self._ray_table(max_length)
+        shape = torch.broadcast_shapes(origin.shape, direction.shape)[1:]
+        lengths = math.ceil(max_length)  # the integer lengths a march tests: 0 .. lengths - 1
+        if shape.numel() * (lengths + 1) <= self.dense_limit:
+            return self._march_dense(origin, direction, max_length, lengths, steps)
+        o = origin.expand(2, *shape).reshape(2, -1)
+        d = direction.expand(2, *shape).reshape(2, -1)
+        start = None if first is None else first.expand(shape).reshape(-1)
+        return self._march_sphere(o, d, max_length, start, steps).reshape(shape)
 
-        for _ in range(self.sphere_iterations):
-            d = depth(length, ox, oy, dx, dy)
-            go = (d > 0) & (length < max_length)
-            step = (d - _STEP_MARGIN).floor().clamp_min_(1.0)
-            length = torch.where(go, (length + step).clamp_max_(max_length), length)
-            n_go = int(go.sum())
-            if n_go < 0.5 * go.numel():  # compact to the rays still marching: most stop in a few jumps
-                stop = ~go
-                out[ids[stop]] = length[stop]
-                ids, ox, oy, dx, dy, length = ids[go], ox[go], oy[go], dx[go], dy[go], length[go]
-            if n_go == 0:
-                break
-        # the tail (rays grazing a wall, where sphere tracing creeps 1 px per jump): test the next
-        # `dense` integer lengths of every remaining ray at once, exactly as the 1 px march would
-        offsets = torch.arange(self.dense_chunk, device=ox.device, dtype=ox.dtype)
-        while ids.numel():
-            cand = (length.unsqueeze(-1) + offsets).clamp_max_(max_length)
-            hit = (depth(cand, ox[:, None], oy[:, None], dx[:, None], dy[:, None]) == 0) | (cand >= max_length)
-            first = torch.where(hit.any(-1), hit.float().argmax(-1), hit.new_full(hit.shape[:1], -1, dtype=torch.long))
-            done = first >= 0
-            out[ids[done]] = cand[done, first[done]]
-            keep = ~done
-            ids, ox, oy, dx, dy = ids[keep], ox[keep], oy[keep], dx[keep], dy[keep]
-            length = length[keep] + self.dense_chunk
-        return out.reshape(shape)
+    def _march_dense(self, origin, direction, max_length, lengths, steps) -> Tensor:
+        """Every integer length ``0 .. lengths - 1`` of every ray tested at once; the first border pixel wins."""
+        length, stop, values = _dense_lengths(lengths, max_length, origin.dtype, origin.device)
+        cells = torch.mul(direction.unsqueeze(-1), length).add_(origin.unsqueeze(-1)).floor_()
+        free = self._lookup(steps, cells, self._ray_row, self._ray_origin)
+        return values.take(torch.minimum(free, stop).argmin(-1))
+
+    def _march_sphere(self, o, d, max_length, start, steps) -> Tensor:
+        """Sphere tracing of rays ``[R]``, then windows of lengths where it creeps; finished rays drop out."""
+        n, row, origin = o.shape[1], self._ray_row, self._ray_origin
+        length = (torch.zeros(n, dtype=o.dtype, device=o.device) if start is None
+                  else start.to(o.dtype).clamp_max_(max_length))
+        out = torch.empty_like(length)
+        ids = None  # the rays still marching, once some have been dropped
+        jumps = 0
+        while True:
+            if jumps < self.sphere_jumps:  # one length per jump
+                free = self._lookup(steps, torch.mul(d, length).add_(o).floor_(), row, origin)
+                length = (length + free).clamp_max_(max_length)  # a ray never looks past max_length
+                going = (free != 0) & (length < max_length)
+            else:  # a window of lengths per jump; it advances past the furthest length it proved free
+                # wider windows as fewer rays remain: the few grazing rays then finish in a jump or two
+                width = min(max(self.window, 1 << (self.window_budget // length.numel()).bit_length() - 1),
+                            math.ceil(max_length) + 1)
+                cand = (length.unsqueeze(-1) + _window(width, o.dtype, o.device)).clamp_max_(max_length)
+                free = self._lookup(steps, torch.mul(d.unsqueeze(-1), cand).add_(o.unsqueeze(-1)).floor_(), row,
+                                    origin)
+                hit = torch.where(free == 0, cand, math.inf).amin(-1)
+                length = torch.minimum((cand + free).amax(-1), hit).clamp_max_(max_length)
+                going = (length < hit) & (length < max_length)
+            jumps += 1
+            count = int(going.sum())
+            if count > self.compact_below * going.numel():
+                continue  # finished rays stay where they are: their lookups repeat the same pixel
+            if ids is None:
+                out.copy_(length)
+            else:
+                out[ids] = length
+            if count == 0:
+                return out
+            keep = going.nonzero().squeeze(-1)
+            ids = keep if ids is None else ids[keep]
+            o, d, length = o[:, keep], d[:, keep], length[keep]
 
     # -- constructors ------------------------------------------------------------------------------
     @classmethod
@@ -725,6 +843,8 @@ def _cache_load(cls, entry: Path, key: str) -> Track | None:
             track.start_line = torch.from_numpy(np.array(line)) if len(line) else None
         if track.field.shape != (h + 2, w + 2) or track.arc_field.dim() != 2 or track.checkpoints.shape[-1:] != (2,):
             return None
+        track._build_ray_table()
+        track._build_arc_table()
         return track
     except Exception:  # a truncated, corrupt or foreign file: rebuild it (it is only a cache)
         return None

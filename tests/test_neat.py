@@ -1,18 +1,44 @@
-"""Tests of trainers/neat.py: the batched networks against neat-python, the config checks, the
-species guard, and short training runs (improvement, resume = uninterrupted)."""
+"""Tests of the NEAT trainer: the batched networks against neat-python, the config checks, the species
+guard, the population as data, short runs on the car (improvement, the run directory, exact resume that
+really starts from the checkpoint), checkpoints that are data, edited or broken run files, one-line CLI
+errors, the sweep driver, and several seeds side by side in one batched env (each seed's run equal to its
+run alone, also across kill and resume)."""
 
 from __future__ import annotations
 
 import configparser
+import json
+import os
 import random
+import subprocess
+import sys
+from pathlib import Path
 
 import neat
+import numpy as np
 import pytest
 import torch
 from neat.genes import DefaultConnectionGene, DefaultNodeGene
+from neat.graphs import feed_forward_layers
 
 import configs
+import torchpf
+from trainers import experiments
+from trainers import feed_forward as ff
 from trainers import neat as tn
+from trainers import neat_batch as nb
+from trainers import neat_state as ns
+from trainers.rundir import load_tensors, read_json
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["--max-steps", "30", "--pop-size", "8", "--episodes-per-genome", "2", "--retest-episodes", "2",
+         "--angle-noise", "5", "--distance-noise", "10", "--quiet", "--no-plots"]
+TINY = [*SMALL, "--seed", "4"]
+TIMING = {"wall_s", "seconds_per_generation", "first_generation", "generations_run"}
+# no noise anywhere and no filter: nothing random in the env, so runs side by side are exact on any torchpf
+NOISELESS = ["--angle-noise", "0", "--distance-noise", "0", "--retest-angle-noise", "0", "--retest-distance-noise", "0"]
+needs_blocks = pytest.mark.skipif(not hasattr(torchpf, "BlockGenerators"),
+                                  reason="torchpf.BlockGenerators (a generator per block of rows) not there yet")
 
 # ------------------------------------------------------------------------------------------------
 # helpers
@@ -40,9 +66,9 @@ def all_functions_config(tmp_path, pop_size=40):
         tmp_path,
         "all.ini",
         NEAT__pop_size=pop_size,
-        DefaultGenome__activation_options=" ".join(tn.ACTIVATIONS),
+        DefaultGenome__activation_options=" ".join(ff.ACTIVATIONS),
         DefaultGenome__activation_mutate_rate=0.4,
-        DefaultGenome__aggregation_options=" ".join(tn.AGGREGATIONS),
+        DefaultGenome__aggregation_options=" ".join(ff.AGGREGATIONS),
         DefaultGenome__aggregation_mutate_rate=0.4,
         DefaultGenome__enabled_mutate_rate=0.2,
         DefaultGenome__response_mutate_rate=0.3,
@@ -50,7 +76,7 @@ def all_functions_config(tmp_path, pop_size=40):
         DefaultGenome__node_add_prob=0.4,
         DefaultGenome__node_delete_prob=0.05,
     )
-    config, _ = tn.load_config(path)
+    config = ns.load_config(path)
     return config
 
 
@@ -66,7 +92,7 @@ def random_fitness(genomes, config):
 
 
 def assert_matches_neat(genomes, config, x, atol, dtype=torch.float64):
-    net = tn.BatchedFeedForwardNetwork.create(genomes, config, dtype=dtype)
+    net = ff.BatchedFeedForwardNetwork.create(genomes, config, dtype=dtype)
     out = net(x.to(dtype)).to(torch.float64)
     assert out.shape == (len(genomes), x.shape[1], config.genome_config.num_outputs)
     for p, g in enumerate(genomes):
@@ -91,7 +117,7 @@ def test_batched_equals_neat_on_evolved_genomes(tmp_path):
     disabled = sum(not c.enabled for g in genomes for c in g.connections.values())
     activations = {n.activation for g in genomes for n in g.nodes.values()}
     aggregations = {n.aggregation for g in genomes for n in g.nodes.values()}
-    depth = max(len(tn.feed_forward_layers(config.genome_config.input_keys, config.genome_config.output_keys,
+    depth = max(len(feed_forward_layers(config.genome_config.input_keys, config.genome_config.output_keys,
                                            [c.key for c in g.connections.values() if c.enabled])[0])
                 for g in genomes)
     assert hidden > 30 and disabled > 10 and len(activations) > 12 and len(aggregations) == 7 and depth >= 3
@@ -102,7 +128,7 @@ def test_batched_equals_neat_on_evolved_genomes(tmp_path):
 
 
 def test_batched_equals_neat_on_paper_config_float32():
-    config, _ = tn.load_config()
+    config = ns.load_config()
     population = neat.Population(config, seed=5)
     population.run(random_fitness, 8)
     genomes = list(population.population.values())
@@ -177,7 +203,7 @@ def test_batched_equals_neat_on_hand_built_edge_cases(tmp_path):
     x[:, 1] = torch.tensor([1.0, 2.0, -1.0, 0.5, 3.0])  # maxabs tie +1.5/-1.5 style inputs
     assert_matches_neat(genomes, config, x, atol=1e-9)
     # the bias-neuron genome gives the same outputs for every input
-    out = tn.BatchedFeedForwardNetwork.create(genomes, config)(x)
+    out = ff.BatchedFeedForwardNetwork.create(genomes, config)(x)
     assert torch.allclose(out[0], out[0, :1].expand_as(out[0]))
 
 
@@ -187,36 +213,24 @@ def test_batched_network_rejects_unsupported_functions_and_bad_inputs(tmp_path):
     config.genome_config.add_activation("wiggle", lambda z: z + 1.0)
     genome.nodes[10].activation = "wiggle"
     with pytest.raises(ValueError, match="activation 'wiggle'"):
-        tn.BatchedFeedForwardNetwork.create([genome], config)
+        ff.BatchedFeedForwardNetwork.create([genome], config)
     genome.nodes[10].activation = "tanh"
     config.genome_config.aggregation_function_defs.add("sum", lambda xs: sum(xs) + 1.0)  # a custom 'sum'
     with pytest.raises(ValueError, match="aggregation 'sum'"):
-        tn.BatchedFeedForwardNetwork.create([genome], config)
+        ff.BatchedFeedForwardNetwork.create([genome], config)
 
-    config, _ = tn.load_config()
+    config = ns.load_config()
     population = neat.Population(config, seed=0)
-    net = tn.BatchedFeedForwardNetwork.create(list(population.population.items()), config)
+    net = ff.BatchedFeedForwardNetwork.create(list(population.population.items()), config)
     with pytest.raises(ValueError, match=r"inputs must have shape \[P=30, B, I=5\]"):
         net(torch.zeros(30, 2, 4))
     with pytest.raises(ValueError, match="no genomes"):
-        tn.BatchedFeedForwardNetwork.create([], config)
+        ff.BatchedFeedForwardNetwork.create([], config)
 
 
 # ------------------------------------------------------------------------------------------------
 # config checks and the species guard
 # ------------------------------------------------------------------------------------------------
-
-
-def test_paper_values_in_config():
-    config, settings = tn.load_config()
-    gc, rc = config.genome_config, config.reproduction_config
-    assert (gc.num_inputs, gc.num_outputs, config.pop_size) == (5, 4, 30)
-    assert gc.activation_default == "tanh" and rc.elitism == 3 and rc.survival_threshold == 0.2
-    assert (gc.conn_add_prob, gc.conn_delete_prob, gc.node_add_prob, gc.node_delete_prob) == (0.5, 0.5, 0.2, 0.2)
-    assert config.species_set_config.compatibility_threshold == 2.0
-    assert gc.single_structural_mutation is False and gc.initial_connection == "full"
-    assert config.seed is None and settings["generations"] == 20
-    assert config.species_set_type is tn.BoundedSpeciesSet
 
 
 @pytest.mark.parametrize(
@@ -233,42 +247,31 @@ def test_paper_values_in_config():
 def test_bad_config_gives_clear_error(tmp_path, kwargs, match):
     path = write_config(tmp_path, **kwargs)
     with pytest.raises(ValueError, match=match):
-        tn.load_config(path)
-
-
-def test_cli_bad_config_is_one_line_without_traceback(tmp_path, capsys):
-    path = tmp_path / "broken.ini"
-    path.write_text("[NEAT]\npop_size = thirty\n")
-    assert tn.main(["--config", str(path), "--out", str(tmp_path / "run"), "--threads", "0"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: bad NEAT config") and "\n" not in err and "Traceback" not in err
-    assert tn.main(["--config", str(tmp_path / "missing.ini"), "--threads", "0"]) == 2
-    assert "does not exist" in capsys.readouterr().err
-    wrong = write_config(tmp_path, DefaultGenome__num_inputs=6)
-    assert tn.main(["--config", str(wrong), "--threads", "0"]) == 2
-    assert "num_inputs = 6, expected 5" in capsys.readouterr().err
+        ns.load_config(path)
 
 
 def test_species_guard_keeps_pop30_elitism3_alive(tmp_path):
     # compatibility threshold 0: every genome founds its own species, far beyond 30 // 3 = 10
     path = write_config(tmp_path, DefaultSpeciesSet__compatibility_threshold=0.0)
-    config, _ = tn.load_config(path)
+    config = ns.load_config(path)
     config.species_set_type = neat.DefaultSpeciesSet  # neat-python as shipped: crashes
     with pytest.raises(RuntimeError, match="Configuration conflict"):
         neat.Population(config, seed=0).run(random_fitness, 3)
-    config, _ = tn.load_config(path)  # guarded
+    config = ns.load_config(path)  # guarded
     population = neat.Population(config, seed=0)
     population.run(random_fitness, 6)
     assert len(population.population) == 30
     assert 1 <= len(population.species.species) <= 10
     members = [gid for s in population.species.species.values() for gid in s.members]
     assert sorted(members) == sorted(population.population)  # every genome in exactly one species
+    assert all(population.species.get_species_id(g) == sid for sid, s in population.species.species.items()
+               for g in s.members)
 
 
 def test_species_guard_changes_nothing_when_species_fit():
     runs = []
-    for species_type in (neat.DefaultSpeciesSet, tn.BoundedSpeciesSet):
-        config, _ = tn.load_config()  # fresh: the genome config carries the node id counter
+    for species_type in (neat.DefaultSpeciesSet, ns.BoundedSpeciesSet):
+        config = ns.load_config()  # fresh: the genome config carries the node id counter
         config.species_set_type = species_type
         population = neat.Population(config, seed=11)
         population.run(random_fitness, 5)
@@ -276,42 +279,468 @@ def test_species_guard_changes_nothing_when_species_fit():
     assert runs[0] == runs[1]
 
 
+
+
+def test_paper_values_in_config():
+    config = ns.load_config()
+    gc, rc = config.genome_config, config.reproduction_config
+    assert (gc.num_inputs, gc.num_outputs, config.pop_size) == (5, 4, 30)
+    assert gc.activation_default == "tanh" and rc.elitism == 3 and rc.survival_threshold == 0.2
+    assert (gc.conn_add_prob, gc.conn_delete_prob, gc.node_add_prob, gc.node_delete_prob) == (0.5, 0.5, 0.2, 0.2)
+    assert config.species_set_config.compatibility_threshold == 2.0
+    assert gc.weight_mutate_rate == 0.8 and gc.bias_mutate_rate == 0.7
+    assert gc.single_structural_mutation is False and gc.initial_connection == "full"
+    assert config.seed is None and config.species_set_type is ns.BoundedSpeciesSet
+    settings = configs.load("neat")
+    assert (settings["generations"], settings["max_generations"]) == (20, 40)
+    parser = configparser.ConfigParser()
+    parser.read(configs.path("neat.ini"))  # neat-python's five sections, nothing else
+    assert set(parser.sections()) == {"NEAT", "DefaultGenome", "DefaultSpeciesSet", "DefaultStagnation",
+                                      "DefaultReproduction"}
+
+
+# ------------------------------------------------------------------------------------------------
+# the population as data
+# ------------------------------------------------------------------------------------------------
+
+
+def test_population_state_is_data_and_continues_exactly(tmp_path):
+    config = all_functions_config(tmp_path, pop_size=30)  # hidden nodes, every function, new species often
+    population = neat.Population(config, seed=7)
+    population.run(random_fitness, 6)
+    ns.population_state(population, population.generation)  # reading the counters must not consume ids
+    state = ns.population_state(population, population.generation)
+    as_json = json.loads(json.dumps(state, allow_nan=False))
+    torch.save(state, tmp_path / "state.pt")
+    assert torch.load(tmp_path / "state.pt", weights_only=True) == as_json
+    rng = random.getstate()
+    population.run(random_fitness, 5)  # the original, continued
+
+    restored = ns.restore_population(as_json, all_functions_config(tmp_path, pop_size=30))
+    rep = next(iter(restored.species.species.values())).representative
+    assert restored.population[rep.key] is rep  # shared objects stay shared
+    assert population.population[population.best_genome.key] is population.best_genome  # an elite: re-evaluated
+    assert restored.population[restored.best_genome.key] is restored.best_genome
+    random.setstate(rng)
+    restored.run(random_fitness, 5)
+    assert ns.population_state(restored, 11) == ns.population_state(population, 11)
+    assert restored.best_genome.key == population.best_genome.key
+    assert len(state["species"]) >= 2 and state["counters"]["node"] is not None
+
+
+def test_population_state_refuses_other_data():
+    config = ns.load_config()
+    with pytest.raises(ValueError, match="not a NEAT population state"):
+        ns.restore_population({"format": "something else"}, config)
+    state = ns.population_state(neat.Population(config, seed=0), 0)
+    del state["genomes"][0]["nodes"]
+    with pytest.raises(ValueError, match="not a valid NEAT population state"):
+        ns.restore_population(state, ns.load_config())
+
+
 # ------------------------------------------------------------------------------------------------
 # training runs on the car (short: few steps, small populations)
 # ------------------------------------------------------------------------------------------------
 
 
-def _run(tmp_path, name, *extra):
-    args = tn.parse_args(["--out", str(tmp_path / name), "--no-plots", *extra])
-    return tn.train(args)
+def run(tmp_path, name, *extra) -> dict:
+    return tn.main(["--out", str(tmp_path / name), *TINY, *extra])
 
 
-def test_short_run_improves_best_fitness_and_saves_its_files(tmp_path):
-    result = _run(tmp_path, "improve", "--generations", "5", "--max-steps", "50", "--pop-size", "16",
-                  "--episodes-per-genome", "1", "--seed", "1")
-    best = [r["best"] for r in result["history"]]
-    assert len(best) == 5 and best[-1] > best[0]
-    out = tmp_path / "improve"
-    for name in ("stats.json", "stats.csv", "winner.pkl", "winner_network.json", "summary.json", "neat.ini"):
+def strip(metrics):
+    return {k: v for k, v in metrics.items() if k not in TIMING}
+
+
+def history(out):
+    return [{k: v for k, v in row.items() if k != "seconds"} for row in read_json(out / "history.json")]
+
+
+def one_line_exit(capsys, argv) -> str:
+    """Run main(argv), expect exit code 2 and exactly one stderr line naming the program; return it."""
+    with pytest.raises(SystemExit) as info:
+        tn.main(argv)
+    assert info.value.code == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("python -m trainers.neat: error: "), lines
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """A finished 2-generation run (so it holds checkpoint.pt and checkpoint.prev.pt); copy it before changing it."""
+    out = tmp_path_factory.mktemp("neat") / "base"
+    metrics = tn.main(["--out", str(out), *TINY, "--generations", "2"])
+    return out, metrics
+
+
+def copy_run(finished_run, tmp_path) -> Path:
+    import shutil
+
+    return Path(shutil.copytree(finished_run[0], tmp_path / "run"))
+
+
+def test_short_run_improves_best_fitness_and_writes_its_files(tmp_path):
+    metrics = tn.main(["--out", str(tmp_path / "run"), "--generations", "5", "--max-steps", "50", "--pop-size", "16",
+                       "--episodes-per-genome", "1", "--retest-episodes", "2", "--seed", "1", "--quiet"])
+    best = metrics["best_per_generation"]
+    assert len(best) == metrics["generations"] == 5 and best[-1] > best[0]
+    out = tmp_path / "run"
+    for name in ("config.json", "neat.ini", "checkpoint.pt", "checkpoint.prev.pt", "history.json", "winner.json",
+                 "winner_trajectory.npy", "metrics.json", "fitness.png", "trajectory.png"):
         assert (out / name).is_file(), name
-    assert len(list((out / "checkpoints").glob("checkpoint-*.pkl.gz"))) == 5
-    assert not list((out / "checkpoints").glob("*.tmp"))
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no temporary files left
+    assert read_json(out / "metrics.json") == metrics
+    trained, higher = metrics["retest"]["trained"], metrics["retest"]["higher"]
+    assert (trained["angle_noise"], higher["angle_noise"], higher["distance_noise"]) == (0, 30, 75)
+    assert trained["episodes"] == higher["episodes"] == 2 and trained["returns"] != higher["returns"]
+    trajectory = np.load(out / "winner_trajectory.npy", allow_pickle=False)
+    start = configs.load("car")["car"]["start"]
+    assert trajectory.shape == (metrics["trajectory_steps"] + 1, 2) and trajectory.dtype == np.float64
+    assert np.allclose(trajectory[0], start) and np.abs(trajectory[-1] - trajectory[0]).sum() > 0
+    # the winner saved as data computes what neat-python computes, and is the run's best genome
+    config = ns.load_config(out / "neat.ini")
+    winner = ns.genome_from_data(read_json(out / "winner.json")["genome"], config)
+    assert (winner.key, winner.fitness) == (metrics["winner"]["key"], metrics["winner"]["fitness"]) == (
+        metrics["winner"]["key"], max(best))
+    x = torch.rand(1, 7, 5, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 10
+    assert_matches_neat([winner], config, x, atol=1e-12)
+    assert load_tensors(out / "checkpoint.pt")["population"]["generation"] == 5
 
 
-def test_resume_equals_uninterrupted_run(tmp_path):
-    common = ["--max-steps", "40", "--episodes-per-genome", "2", "--angle-noise", "5",
-              "--distance-noise", "10", "--pop-size", "8", "--seed", "4"]
-    full = _run(tmp_path, "full", *common, "--generations", "4")
-    _run(tmp_path, "part", *common, "--generations", "2")
-    resumed = tn.train(tn.parse_args(["--resume", str(tmp_path / "part"), "--generations", "4", "--no-plots"]))
+def test_kill_and_resume_equals_uninterrupted_and_starts_from_the_checkpoint(tmp_path, monkeypatch):
+    full = run(tmp_path, "full", "--generations", "4", "--filter", "pf")  # the filter's draws must repeat too
+    real, calls = nb.Evaluator.returns, []
 
-    def strip(history):
-        return [{k: v for k, v in row.items() if k != "seconds"} for row in history]
+    def killed_in_generation_2(self, groups, *args, **kwargs):
+        calls.append([len(group) for group in groups])
+        if len(calls) == 3:
+            raise KeyboardInterrupt  # the process dies while generation 2 is evaluated
+        return real(self, groups, *args, **kwargs)
 
-    assert strip(resumed["history"]) == strip(full["history"])
-    assert str(resumed["winner"]) == str(full["winner"]) and resumed["winner"].fitness == full["winner"].fitness
-    pop_full, _ = tn.restore_checkpoint(tmp_path / "full" / "checkpoints" / "checkpoint-4.pkl.gz")
-    pop_resumed, _ = tn.restore_checkpoint(tmp_path / "part" / "checkpoints" / "checkpoint-4.pkl.gz")
-    assert {k: str(g) for k, g in pop_full.population.items()} == {
-        k: str(g) for k, g in pop_resumed.population.items()
-    }
+    monkeypatch.setattr(nb.Evaluator, "returns", killed_in_generation_2)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path, "part", "--generations", "4", "--filter", "pf")
+    monkeypatch.undo()
+    random.seed(99), torch.manual_seed(99)  # as in a new process: the global RNGs are elsewhere
+    part = tmp_path / "part"
+    assert not (part / "metrics.json").exists()
+    assert load_tensors(part / "checkpoint.pt")["population"]["generation"] == 2
+    resumed = tn.main(["--resume", str(part), "--quiet", "--no-plots"])
+    # the resumed run evaluated generations 2 and 3 only, and ends exactly where the uninterrupted one does
+    assert (resumed["first_generation"], resumed["generations_run"]) == (2, 2)
+    assert (full["first_generation"], full["generations_run"]) == (0, 4) and calls == [[8]] * 3  # --pop-size 8
+    assert strip(resumed) == strip(full)
+    assert history(part) == history(tmp_path / "full")
+    assert read_json(part / "winner.json") == read_json(tmp_path / "full" / "winner.json")
+    assert np.array_equal(np.load(part / "winner_trajectory.npy"), np.load(tmp_path / "full" / "winner_trajectory.npy"))
+    pop = [load_tensors(d / "checkpoint.pt")["population"] for d in (part, tmp_path / "full")]
+    assert pop[0] == pop[1]
+
+
+def test_resume_with_more_generations_extends_the_run(tmp_path, finished_run, monkeypatch, capsys):
+    out = copy_run(finished_run, tmp_path)
+
+    def killed(self, *args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(nb.Evaluator, "returns", killed)
+    with pytest.raises(KeyboardInterrupt):  # killed while extending: no longer a finished run
+        tn.main(["--resume", str(out), "--generations", "3", "--quiet", "--no-plots"])
+    monkeypatch.undo()
+    assert not experiments.RunDir(out).finished()
+    extended = tn.main(["--resume", str(out), "--quiet", "--no-plots"])
+    assert (extended["first_generation"], extended["generations_run"], extended["generations"]) == (2, 1, 3)
+    assert history(out)[:2] == [{k: v for k, v in r.items() if k != "seconds"}
+                                for r in read_json(finished_run[0] / "history.json")]
+    assert read_json(out / "config.json")["generations"] == 3
+    before = (out / "metrics.json").read_bytes()
+    assert "--generations 2" in one_line_exit(capsys, ["--resume", str(out), "--generations", "2"])
+    assert (out / "metrics.json").read_bytes() == before and read_json(out / "config.json")["generations"] == 3
+    full = run(tmp_path, "full", "--generations", "3")
+    assert strip(extended) == strip(full)
+
+
+def test_other_pf_model_and_track_reach_the_env_also_from_a_config_file(tmp_path):
+    (tmp_path / "pose.yaml").write_text("filter: pf\npf_model: pose\ntrack: oval\ngenerations: 1\n")
+    metrics = run(tmp_path, "pose", "--config", str(tmp_path / "pose.yaml"), "--pop-size", "4", "--max-steps", "8")
+    cfg = read_json(tmp_path / "pose" / "config.json")
+    assert (cfg["filter"], cfg["pf_model"], cfg["track"]) == ("pf", "pose", "oval")
+    env = nb.make_env(2, "pf", "oval", 5.0, 10.0, 8, "pose", "cpu")
+    assert type(env.transform.model).__name__ == "PoseFilterModel" and env.base_env.track.name == "oval"
+    assert metrics["generations"] == 1 and np.isfinite(metrics["best"])
+
+
+# ------------------------------------------------------------------------------------------------
+# runs that cannot be turned against their user, or lost
+# ------------------------------------------------------------------------------------------------
+
+
+class _Payload:
+    """Unpickling this writes a file: what a crafted checkpoint would do."""
+
+    def __init__(self, target):
+        self.target = target
+
+    def __reduce__(self):
+        return (open, (self.target, "w"))
+
+
+def test_crafted_pickle_checkpoint_is_refused_and_runs_nothing(tmp_path, finished_run, capsys):
+    out = copy_run(finished_run, tmp_path)
+    target = tmp_path / "pwned"
+    for name in ("checkpoint.pt", "checkpoint.prev.pt"):
+        state = load_tensors(out / name)
+        state["population"]["genomes"][0] = _Payload(str(target))
+        torch.save(state, out / name)  # a full pickle, as a crafted file would be
+    line = one_line_exit(capsys, ["--resume", str(out)])
+    assert "refused" in line and "checkpoint" in line and not target.exists()
+
+
+@pytest.mark.parametrize("damage", ["empty", "truncated", "garbage"])
+def test_broken_checkpoint_falls_back_to_the_previous_one_or_names_the_file(tmp_path, finished_run, capsys, damage):
+    out = copy_run(finished_run, tmp_path)
+    data = (out / "checkpoint.pt").read_bytes()
+    broken = {"empty": b"", "truncated": data[: len(data) // 2], "garbage": os.urandom(500)}[damage]
+    (out / "checkpoint.pt").write_bytes(broken)
+    (out / "metrics.json").unlink()
+    if damage == "truncated":  # checkpoint.prev.pt is intact: resume from it (generation 1), and say so
+        metrics = tn.main(["--resume", str(out), "--quiet", "--no-plots"])
+        err = capsys.readouterr().err
+        assert "checkpoint.pt" in err and "previous checkpoint" in err and len(err.strip().splitlines()) == 1
+        assert (metrics["first_generation"], metrics["generations_run"]) == (1, 1)
+        assert strip(metrics) == strip(finished_run[1])
+    else:
+        (out / "checkpoint.prev.pt").unlink()
+        line = one_line_exit(capsys, ["--resume", str(out)])
+        assert str(out / "checkpoint.pt") in line
+
+
+@pytest.mark.parametrize("name, damage", [("config.json", b""), ("config.json", b'{"filter": "no'),
+                                          ("config.json", b"\x00\xff garbage")])
+def test_broken_config_file_is_one_line_naming_it(tmp_path, finished_run, capsys, name, damage):
+    out = copy_run(finished_run, tmp_path)
+    (out / name).write_bytes(damage)
+    assert str(out / name) in one_line_exit(capsys, ["--resume", str(out)])
+
+
+def test_broken_metrics_marks_the_run_unfinished_and_resume_rewrites_it(tmp_path, finished_run):
+    out = copy_run(finished_run, tmp_path)
+    (out / "metrics.json").write_text('{"best": 1')
+    assert not experiments.RunDir(out).finished()
+    metrics = tn.main(["--resume", str(out), "--quiet", "--no-plots"])
+    assert metrics["generations_run"] == 0 and strip(metrics) == strip(finished_run[1])
+    assert read_json(out / "metrics.json") == metrics
+
+
+@pytest.mark.parametrize("key, value, match", [("filter", "pf", "'filter'"), ("seed", 5, "'seed'"),
+                                               ("generations", "many", "'generations'"),
+                                               ("angle_noise", [1], "'angle_noise'")])
+def test_edited_config_is_refused_naming_the_key(tmp_path, finished_run, capsys, key, value, match):
+    out = copy_run(finished_run, tmp_path)
+    cfg = read_json(out / "config.json")
+    (out / "config.json").write_text(json.dumps(cfg | {key: value}))
+    assert match in one_line_exit(capsys, ["--resume", str(out)])
+
+
+def test_resume_refuses_a_flag_that_changes_the_experiment(tmp_path, finished_run, capsys):
+    out = copy_run(finished_run, tmp_path)
+    line = one_line_exit(capsys, ["--resume", str(out), "--filter", "pf"])
+    assert "--filter 'pf'" in line and "config.json" in line
+
+
+@pytest.mark.parametrize("flags, match", [
+    (["--device", "cuda"], "--device"), (["--device", "tpu"], "--device"), (["--threads", "-1"], "--threads"),
+    (["--seed", "-1"], "--seed"), (["--seed", str(2**31)], "--seed"), (["--generations", "41"], "--generations"),
+    (["--generations", "0"], "--generations"), (["--pop-size", "1"], "--pop-size"), (["--filter", "kf"], "--filter"),
+    (["--angle-noise", "nan"], "--angle-noise"), (["--track", "nosuch"], "track"),
+    (["--neat-config", "missing.ini"], "missing.ini"),
+    (["--seeds", "3", "1", "3"], "--seeds 3 1 3: seed 3 appears twice"),
+    (["--seeds", "1", "-1"], "--seeds"), (["--seeds", str(2**31)], "--seeds"), (["--seeds"], "--seeds"),
+    (["--seed", "1", "--seeds", "2", "3"], "--seeds: not allowed with argument --seed"),
+])
+def test_bad_cli_value_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, flags, match):
+    out = tmp_path / "run"
+    assert match in one_line_exit(capsys, ["--out", str(out), *flags])
+    assert not out.exists()
+
+
+def test_bad_out_and_config_files_are_one_line(tmp_path, capsys):
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    assert "--out" in one_line_exit(capsys, ["--out", str(a_file)])
+    assert "--out" in one_line_exit(capsys, ["--out", str(a_file / "sub")])  # cannot be created
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("generations: [1, 2\n")
+    assert "--config" in one_line_exit(capsys, ["--config", str(broken), "--out", str(tmp_path / "r")])
+    broken.write_text("generation: 3\n")
+    assert "'generation'" in one_line_exit(capsys, ["--config", str(broken), "--out", str(tmp_path / "r")])
+    broken.write_text("generations: 0\n")
+    assert "--generations" in one_line_exit(capsys, ["--config", str(broken), "--out", str(tmp_path / "r")])
+    broken.write_text("dtype: float16\n")
+    assert "--dtype" in one_line_exit(capsys, ["--config", str(broken), "--out", str(tmp_path / "r")])
+    ini = tmp_path / "broken.ini"
+    ini.write_text("[NEAT]\npop_size = thirty\n")
+    assert "bad NEAT config" in one_line_exit(capsys, ["--neat-config", str(ini), "--out", str(tmp_path / "r")])
+    wrong = ["--neat-config", str(write_config(tmp_path, DefaultGenome__num_inputs=6)), "--out", str(tmp_path / "r")]
+    assert "num_inputs = 6, expected 5" in one_line_exit(capsys, wrong)
+    assert not (tmp_path / "r").exists()
+
+
+def test_new_run_into_another_runs_directory_is_refused_unless_overwrite(tmp_path, finished_run, capsys):
+    out = copy_run(finished_run, tmp_path)
+    before = (out / "metrics.json").read_bytes()
+    assert "--overwrite" in one_line_exit(capsys, ["--out", str(out), *TINY, "--generations", "1"])
+    assert (out / "metrics.json").read_bytes() == before
+    metrics = tn.main(["--out", str(out), *TINY, "--generations", "1", "--overwrite"])
+    assert metrics["generations"] == 1 and read_json(out / "config.json")["generations"] == 1
+
+
+@pytest.mark.parametrize("flags", [["--threads", "-1"], ["--resume", "no/such/run"]])
+def test_cli_errors_are_one_line_exit_2_in_a_subprocess(tmp_path, flags):
+    proc = subprocess.run([sys.executable, "-m", "trainers.neat", *flags], cwd=tmp_path, capture_output=True,
+                          text=True, env=os.environ | {"PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+    assert proc.stderr.startswith("python -m trainers.neat: error: ") and flags[1] in proc.stderr
+    assert not list(tmp_path.iterdir())
+
+
+# ------------------------------------------------------------------------------------------------
+# the sweep driver
+# ------------------------------------------------------------------------------------------------
+
+
+def test_sweep_runs_every_filter_and_level_and_reuses_finished_units(tmp_path):
+    out = tmp_path / "sweep"
+    flags = ["--generations", "1", "--max-steps", "8", "--pop-size", "4", "--episodes-per-genome", "1",
+             "--retest-episodes", "2"]
+    summary = experiments.neat_sweep(out, seeds=[0], levels=[[5, 10]], filters=["none", "pf"], flags=flags,
+                                     progress=False)
+    assert {u["status"] for u in summary["units"].values()} == {"done"}
+    assert [(r["level"], r["filter"], r["runs"]) for r in summary["table"]] == [("5/10", "none", 1), ("5/10", "pf", 1)]
+    row = summary["table"][0]
+    metrics = read_json(out / "none-a5-d10-s0" / "metrics.json")
+    assert row["retest_higher"]["mean"] == metrics["retest"]["higher"]["mean"] and row["higher_noise"] == [30, 75]
+    assert read_json(out / "pf-a5-d10-s0" / "config.json")["filter"] == "pf"
+    for name in ("sweep.json", "fitness-a5-d10.png", "retest.png"):
+        assert (out / name).is_file(), name
+    again = experiments.neat_sweep(out, seeds=[0], levels=[[5, 10]], filters=["none", "pf"], flags=flags,
+                                   progress=False)
+    assert {u["status"] for u in again["units"].values()} == {"reused"} and again["table"] == summary["table"]
+
+
+# ------------------------------------------------------------------------------------------------
+# several seeds side by side in one batched env
+# ------------------------------------------------------------------------------------------------
+
+
+def same_run(a: Path, b: Path, ignore=("wall_s", "seconds_per_generation")) -> None:
+    """``a`` and ``b`` hold the same run: the same files, equal but for the timings (and the metrics ``ignore``)."""
+    for name in ("config.json", "neat.ini", "winner.json"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    assert history(a) == history(b)
+    assert {k: v for k, v in read_json(a / "metrics.json").items() if k not in ignore} == {
+        k: v for k, v in read_json(b / "metrics.json").items() if k not in ignore}
+    assert np.array_equal(np.load(a / "winner_trajectory.npy"), np.load(b / "winner_trajectory.npy"))
+    ca, cb = (load_tensors(d / "checkpoint.pt") for d in (a, b))
+    assert ca["population"] == cb["population"] and ca["config"] == cb["config"]
+    for key in ("torch", "python", "numpy", "generators"):  # every RNG state, each seed's own
+        assert str(ca["rng"][key]) == str(cb["rng"][key]), key
+
+
+def test_seeds_side_by_side_equal_their_runs_alone_even_killed_between_their_checkpoints(tmp_path, monkeypatch,
+                                                                                        capsys):
+    flags = [*SMALL, *NOISELESS, "--generations", "3"]
+    metrics = tn.main(["--out", str(tmp_path / "multi"), *flags, "--seeds", "5", "4"])
+    assert sorted(metrics) == [4, 5] and sorted(p.name for p in (tmp_path / "multi").iterdir()) == ["seed-4", "seed-5"]
+    random.seed(99), torch.manual_seed(99)  # runs draw from their own RNGs, not from the process's
+    for k in (4, 5):
+        alone = tn.main(["--out", str(tmp_path / f"alone-{k}"), *flags, "--seed", str(k)])
+        same_run(tmp_path / "multi" / f"seed-{k}", tmp_path / f"alone-{k}")
+        assert strip(metrics[k]) == strip(alone) and metrics[k]["generations_run"] == 3
+    assert history(tmp_path / "multi" / "seed-4") != history(tmp_path / "multi" / "seed-5")
+
+    # killed after seed 4 saved generation 1 and before seed 5 did: the seeds resume one generation apart
+    real, saved = experiments.RunDir.save_checkpoint, []
+
+    def dies_in_the_fourth_save(self, state):
+        if len(saved) == 3:
+            raise KeyboardInterrupt
+        saved.append(self.path.name)
+        real(self, state)
+
+    monkeypatch.setattr(experiments.RunDir, "save_checkpoint", dies_in_the_fourth_save)
+    with pytest.raises(KeyboardInterrupt):
+        tn.main(["--out", str(tmp_path / "part"), *flags, "--seeds", "4", "5"])
+    monkeypatch.undo()
+    assert saved == ["seed-4", "seed-5", "seed-4"]
+    resumed = tn.main(["--resume", str(tmp_path / "part"), "--quiet", "--no-plots"])
+    assert [(resumed[k]["first_generation"], resumed[k]["generations_run"]) for k in (4, 5)] == [(2, 1), (1, 2)]
+    for k in (4, 5):
+        same_run(tmp_path / "part" / f"seed-{k}", tmp_path / "multi" / f"seed-{k}", ignore=TIMING)
+
+    # a resume keeps its seeds; --seed and --seeds belong to runs of one and of several seeds
+    part = str(tmp_path / "part")
+    assert "--seeds 4 6" in one_line_exit(capsys, ["--resume", part, "--seeds", "4", "6"])
+    assert "--seed 9" in one_line_exit(capsys, ["--resume", part, "--seed", "9"])
+    assert "--seeds" in one_line_exit(capsys, ["--resume", str(tmp_path / "alone-4"), "--seeds", "4"])
+    assert "--overwrite" in one_line_exit(capsys, ["--out", part, *flags, "--seeds", "4", "7"])
+    assert "one seed" in one_line_exit(capsys, ["--out", str(tmp_path / "alone-4"), *flags, "--seeds", "4", "7"])
+    assert not (tmp_path / "part" / "seed-7").exists()
+    cfg = read_json(tmp_path / "part" / "seed-5" / "config.json")
+    (tmp_path / "part" / "seed-5" / "config.json").write_text(json.dumps(cfg | {"filter": "pf"}))
+    assert "seed-5/config.json: key 'filter' differs" in one_line_exit(capsys, ["--resume", part])
+
+
+def test_seeds_kill_and_resume_equals_uninterrupted_with_the_filter(tmp_path, monkeypatch):
+    flags = [*SMALL, "--generations", "3", "--filter", "pf", "--seeds", "4", "5"]
+    tn.main(["--out", str(tmp_path / "full"), *flags])
+    real, calls = nb.Evaluator.returns, []
+
+    def killed_in_generation_2(self, groups, *args, **kwargs):
+        calls.append([len(group) for group in groups])
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(self, groups, *args, **kwargs)
+
+    monkeypatch.setattr(nb.Evaluator, "returns", killed_in_generation_2)
+    with pytest.raises(KeyboardInterrupt):
+        tn.main(["--out", str(tmp_path / "part"), *flags])
+    monkeypatch.undo()
+    assert calls == [[8, 8]] * 3  # both seeds' populations in each evaluation
+    random.seed(99), torch.manual_seed(99)
+    resumed = tn.main(["--resume", str(tmp_path / "part"), "--quiet", "--no-plots"])
+    for k in (4, 5):
+        assert (resumed[k]["first_generation"], resumed[k]["generations_run"]) == (2, 1)
+        same_run(tmp_path / "part" / f"seed-{k}", tmp_path / "full" / f"seed-{k}", ignore=TIMING)
+
+
+@needs_blocks
+def test_seeds_side_by_side_with_noise_and_the_filter_equal_their_runs_alone(tmp_path):
+    flags = [*SMALL, "--generations", "3", "--filter", "pf", "--angle-noise", "20", "--distance-noise", "50"]
+    tn.main(["--out", str(tmp_path / "multi"), *flags, "--seeds", "4", "5", "6"])
+    for k in (4, 6):
+        tn.main(["--out", str(tmp_path / f"alone-{k}"), *flags, "--seed", str(k)])
+        same_run(tmp_path / "multi" / f"seed-{k}", tmp_path / f"alone-{k}")
+
+
+def test_side_by_side_returns_per_seed_exact_with_block_generators_else_equal_in_distribution():
+    """Without ``torchpf.BlockGenerators`` the batch has one noise stream (the env draws every car's noise in
+    one call from ``env.generator``, the filter every cloud's from its generator), so a seed's cars cannot get
+    the draws they get alone; they get draws of the same distribution. Paired by genome, the returns side by
+    side and alone are then centred on each other and strongly correlated (a genome's own driving dominates)."""
+    from scipy import stats
+
+    seeds, configs_ = [3, 4, 5, 6, 7, 8], [ns.load_config() for _ in range(6)]
+    for config in configs_:
+        config.pop_size = 16
+    groups = [list(neat.Population(config, seed=k).population.values()) for k, config in zip(seeds, configs_)]
+    evaluator = nb.Evaluator("pf", "default", 20.0, 50.0, 2, 40, 30.0)
+    side = torch.cat([r.mean(1) for r, _ in evaluator.returns(groups, configs_[0], seeds)])
+    alone = torch.cat([evaluator.returns([g], c, [k])[0][0].mean(1) for g, c, k in zip(groups, configs_, seeds)])
+    if hasattr(torchpf, "BlockGenerators"):
+        assert torch.equal(side, alone)
+        return
+    assert not torch.equal(side, alone)
+    assert stats.wilcoxon(side.numpy(), alone.numpy()).pvalue > 0.01
+    assert stats.spearmanr(side.numpy(), alone.numpy()).statistic > 0.6

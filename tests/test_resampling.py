@@ -1,4 +1,4 @@
-"""Resampling schemes and the effective sample size (torchpf.resampling; issue 2, "Resamplers", "ESS").
+"""Resampling schemes and the effective sample size (torchpf.resampling).
 
 Random weight vectors come from hypothesis; every draw uses a seeded ``torch.Generator``.
 """
@@ -12,6 +12,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy import stats
 
 from torchpf import resampling
 
@@ -103,24 +104,38 @@ def test_expected_counts_equal_n_w(scheme):
     assert ((mean_counts - n * w).abs() <= 4 * se + 1e-12).all()
 
 
-def _chi2_critical(df, z=3.09):
-    """Upper 0.1 % point of chi-square(df) by the Wilson-Hilferty approximation (z = 3.09)."""
-    return df * (1 - 2 / (9 * df) + z * math.sqrt(2 / (9 * df))) ** 3
-
-
-def test_multinomial_passes_chi_square():
-    g = torch.Generator().manual_seed(1)
-    n, rows = 30, 400
-    w = torch.rand(n, generator=g, dtype=torch.float64) + 0.05
+def _per_row_chi_square(scheme, rows=1000, n=400, heavy=8, seed=1):
+    """Pearson's statistic of every row's offspring counts against ``N w``: ``[rows]``, with its degrees
+    of freedom. ``heavy`` particles share the weight (expected counts 30-75 each), the rest weigh 0."""
+    g = torch.Generator().manual_seed(seed)
+    w = torch.zeros(n, dtype=torch.float64)
+    chosen = torch.randperm(n, generator=g)[:heavy]
+    w[chosen] = torch.rand(heavy, generator=g, dtype=torch.float64) + 0.5
     w = w / w.sum()
-    idx = resampling.multinomial(w.log().expand(rows, n), g)
-    observed = torch.bincount(idx.reshape(-1), minlength=n).double()
-    expected = rows * n * w
-    chi2 = float(((observed - expected) ** 2 / expected).sum())
-    assert chi2 < _chi2_critical(n - 1), chi2
-    # and the test has power: systematic counts are far too regular to look multinomial
-    sys_counts = _counts(resampling.systematic(w.log().expand(rows, n), g), n).double()
-    assert sys_counts.var(0).mean() < 0.5 * (n * w * (1 - w)).mean()
+    idx = resampling.get(scheme)(w.log().expand(rows, n), g)
+    counts = _counts(idx, n).double()
+    assert (counts.sum(-1) == n).all() and (counts[:, w == 0] == 0).all()
+    expected = n * w[chosen]
+    return ((counts[:, chosen] - expected) ** 2 / expected).sum(-1), heavy - 1
+
+
+def test_multinomial_counts_pass_a_chi_square_test_row_by_row():
+    # Each row is one multinomial draw: its statistic follows chi-square(df). Across rows, their
+    # distribution must match chi-square(df) (Kolmogorov-Smirnov), about 5 % of rows exceed the 95 %
+    # point, and their sum (sensitive to a small bias shared by every row) follows chi-square(rows df).
+    chi2, df = _per_row_chi_square("multinomial")
+    assert stats.kstest(chi2.numpy(), stats.chi2(df).cdf).pvalue > 1e-3
+    exceed = float((chi2 > stats.chi2(df).ppf(0.95)).double().mean())
+    assert 0.03 < exceed < 0.07, exceed
+    assert stats.chi2(chi2.numel() * df).sf(float(chi2.sum())) > 1e-3
+
+
+@pytest.mark.parametrize("scheme", ["systematic", "stratified", "residual"])
+def test_row_by_row_chi_square_has_power_against_low_variance_schemes(scheme):
+    # The same test rejects schemes whose counts are too regular to be multinomial.
+    chi2, df = _per_row_chi_square(scheme)
+    assert stats.kstest(chi2.numpy(), stats.chi2(df).cdf).pvalue < 1e-9
+    assert float(chi2.mean()) < 0.1 * df
 
 
 def _systematic_reference(w, u):

@@ -1,4 +1,4 @@
-"""The batched bootstrap (SIR) particle filter (paper Sec. "Particle filter"; SPEC "torchpf").
+"""The batched bootstrap (SIR) particle filter (paper Sec. "Particle filter").
 
 One :meth:`ParticleFilter.step` per time step, for every row of any batch shape at once:
 
@@ -12,9 +12,11 @@ Resampling is done lazily at the start of the next step so that the state a step
 its estimate, the weighted mean) comes from the weighted particles, before resampling noise.
 
 Collapse: where every likelihood of a row is zero (below float64's smallest normal number, about
-``exp(-708)``, see ``collapse_log_likelihood``), NaN or inf (an outlier, a NaN reading), the row keeps its predicted
-particles and previous weights, adds nothing to its evidence and counts one collapse in
-``state.collapses``; no NaN or inf ever reaches the outputs.
+``exp(-708)``, see ``collapse_log_likelihood``), NaN or inf (an outlier, a NaN reading), the row keeps
+its predicted particles and previous weights, adds nothing to its evidence and counts one collapse in
+``state.collapses``. A NaN or infinite control is a failed step too: the row keeps the cloud it had
+before the step, adds nothing to its evidence and counts one collapse. No NaN or inf ever reaches the
+outputs.
 
 Gradients (``gradient=``): ``None`` detaches the weights at resampling; ``"stop_gradient"`` uses
 the estimator of Scibior & Wood (2021), ``lw = -log N + lw[a] - stop_grad(lw[a])``, which leaves
@@ -32,8 +34,8 @@ Example::
     >>> pf = ParticleFilter(model, num_particles=256)
     >>> state = pf.init((8,))
     >>> state = pf.step(state, observation=torch.zeros(8, 2))
-    >>> pf.estimate(state).shape
-    torch.Size([8, 2])
+    >>> pf.estimate(state).shape, state.ess.shape
+    (torch.Size([8, 2]), torch.Size([8]))
 """
 
 from __future__ import annotations
@@ -49,17 +51,18 @@ from torchpf import resampling as _resampling
 from torchpf.models import StateSpaceModel
 
 GRADIENT_MODES = (None, "stop_gradient", "soft")
-_LOG_FLOOR = -80.0  # exp() below ~-88 in float32 hits denormals: a slow path, and weights of 0 anyway
+# A step over many rows runs in chunks of about this many particles: every temporary of a chunk then
+# stays in cache and is reused by the memory allocator instead of being mapped afresh from the system.
+CHUNK_PARTICLES = 2**19
 
 
-def _normalise_fast(joint: Tensor, floor: float) -> tuple[Tensor, Tensor] | None:
-    """``(joint - logsumexp, logsumexp)`` over the last dim, or ``None`` if any row's normaliser is not
-    finite (a NaN or +inf somewhere, or every entry -inf) or below ``floor``: the caller then takes
-    the careful path."""
+def _log_normaliser(joint: Tensor, floor: float) -> Tensor | None:
+    """``logsumexp`` over the last dim ``[*B, 1]``, or ``None`` if any row's is not finite (a NaN or +inf
+    somewhere, or every entry -inf) or below ``floor``: the caller then takes the careful path."""
     lse = torch.logsumexp(joint, dim=-1, keepdim=True)
     if not bool((torch.isfinite(lse) & (lse >= floor)).all()):
         return None
-    return joint - lse, lse.squeeze(-1)
+    return lse
 
 
 def _gather_particles(particles: Tensor, idx: Tensor) -> Tensor:
@@ -72,17 +75,61 @@ def _gather_particles(particles: Tensor, idx: Tensor) -> Tensor:
     return particles.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, d))
 
 
-class FilterState(NamedTuple):
-    """The per-row state of a particle filter.
+def _empty_like_layout(t: Tensor) -> Tensor:
+    """An uninitialised tensor like ``t``, particle-last (``[..., D, N]`` in memory) when ``t`` is."""
+    if t.dim() >= 2 and not t.is_contiguous() and t.transpose(-1, -2).is_contiguous():
+        return t.new_empty((*t.shape[:-2], t.shape[-1], t.shape[-2])).transpose(-1, -2)
+    return t.new_empty(t.shape)
 
-    ``particles [*B, N, D]``, normalised ``log_weights [*B, N]``, running ``log_evidence [*B]``
-    (``log p(z_1..t)``), ``collapses [*B]`` (int64 count of steps where every likelihood failed).
-    """
 
+class _StoredState(NamedTuple):
     particles: Tensor
     log_weights: Tensor
     log_evidence: Tensor
     collapses: Tensor
+
+
+class FilterState(_StoredState):
+    """The per-row state of a particle filter: a value, built once and never edited in place.
+
+    Stored (what iterating the state, ``FilterState._fields`` and a tensordict hold):
+    ``particles [*B, N, D]``, normalised ``log_weights [*B, N]``, running ``log_evidence [*B]``
+    (``log p(z_1..t)``), ``collapses [*B]`` (int64 count of failed steps).
+
+    Derived from ``log_weights`` and carried by every state a filter returns: ``weights [*B, N]``
+    (``exp(log_weights)``, detached, floored at ``exp(-80)``; see
+    :func:`torchpf.resampling.linear_weights`) and ``ess [*B]``, the effective sample size the next
+    step's resampling decision reads. A state built from its four stored tensors (as through a
+    tensordict), or by ``_replace``, has ``weights = ess = None``; the filter then derives them the same
+    way, so it steps bit for bit like the state it was copied from.
+    """
+
+    weights: Tensor | None = None
+    ess: Tensor | None = None
+
+    def __new__(cls, particles: Tensor, log_weights: Tensor, log_evidence: Tensor, collapses: Tensor,
+                weights: Tensor | None = None, ess: Tensor | None = None):
+        state = super().__new__(cls, particles, log_weights, log_evidence, collapses)
+        if weights is not None and ess is not None:
+            state.weights, state.ess = weights, ess
+        return state
+
+
+def _derive(log_weights: Tensor) -> tuple[Tensor, Tensor]:
+    """``(weights, ess)`` of normalised ``log_weights [*B, N]``: the values a state carries."""
+    weights = _resampling.linear_weights(log_weights.detach())
+    return weights, _resampling.ess_from_weights(weights)
+
+
+def _with_derived(particles: Tensor, log_weights: Tensor, log_evidence: Tensor, collapses: Tensor) -> FilterState:
+    return FilterState(particles, log_weights, log_evidence, collapses, *_derive(log_weights))
+
+
+def _derived(state: FilterState) -> tuple[Tensor, Tensor]:
+    """The state's ``(weights, ess)``: carried, or derived from its log-weights."""
+    if state.weights is not None and state.ess is not None:
+        return state.weights, state.ess
+    return _derive(state.log_weights)
 
 
 class ParticleFilter(nn.Module):
@@ -95,7 +142,7 @@ class ParticleFilter(nn.Module):
         ess_threshold: resample a row when ``ESS < ess_threshold * N``; in ``[0, 1]`` (0: never).
         gradient: ``None``, ``"stop_gradient"`` or ``"soft"`` (see the module docstring).
         soft_alpha: the mixing weight of soft resampling, in ``(0, 1]``.
-        compile: opt-in ``torch.compile`` of the weighting step (off by default; compiling costs
+        compile: opt-in ``torch.compile`` of the weights' normaliser (off by default; compiling costs
             tens of seconds per shape on a small CPU).
         collapse_log_likelihood: a row collapses when no particle's log-likelihood reaches this
             value (or every one is NaN/inf). ``None`` (default): the log of float64's smallest normal
@@ -106,12 +153,17 @@ class ParticleFilter(nn.Module):
             impossible (``-inf``/NaN) likelihoods collapse; use it for filters that must be able to
             re-localise from far off (the step then always reweights in log space).
 
+    Rows are independent filters: the model may couple only the trailing dims of its own
+    ``batch_shape`` (the car's five radars), never two rows of the env batch. A step over many rows
+    runs in chunks of rows (see ``CHUNK_PARTICLES``); every chunk is resampled before any is
+    predicted, so the random draws come in the order of an unchunked step and the results do not
+    depend on the chunking (for models that draw their noise in one call per step).
+
     Speed notes (the results do not depend on them): clouds are kept particle-last in memory
     (``[*B, D, N]`` storage behind the public ``[*B, N, D]`` view, see
-    :func:`torchpf.models.particle_layout`); the linear weights and ESS computed when a step
-    normalises are remembered for the state it returns, so :meth:`estimate` and the next step's
-    resampling decision reuse them (the same function of the log-weights either way, so a state
-    rebuilt from its tensors gives bit-identical results).
+    :func:`torchpf.models.particle_layout`); the weights and ESS a step computes travel in the
+    state it returns (:class:`FilterState`), so :meth:`estimate` and the next step's resampling
+    decision reuse them.
     """
 
     def __init__(self, model: nn.Module, num_particles: int = 500, resampling: str = "systematic",
@@ -142,9 +194,7 @@ class ParticleFilter(nn.Module):
         self.gradient = gradient
         self.soft_alpha = float(soft_alpha)
         self.compile = bool(compile)
-        self._normalise = torch.compile(_normalise_fast, dynamic=False) if self.compile else _normalise_fast
-        # (log_weights, weights, weight sums, ess, version) of the last state made: see _weights_ess.
-        self._cache: tuple | None = None
+        self._log_normaliser = torch.compile(_log_normaliser, dynamic=False) if self.compile else _log_normaliser
 
     # ------------------------------------------------------------------------------------------
     def init(self, batch_shape: Sequence[int] = (), observation: Tensor | None = None,
@@ -160,11 +210,12 @@ class ParticleFilter(nn.Module):
                              f"{(*batch_shape, n, 'D')}")
         lw = particles.new_full((*batch_shape, n), -math.log(n))
         zeros = particles.new_zeros(batch_shape)
-        state = FilterState(particles, lw, zeros, torch.zeros(batch_shape, dtype=torch.long,
-                                                                   device=particles.device))
-        if observation is not None:
-            state = self._update(state, observation, uniform=not lw.requires_grad)
-        return state
+        collapses = torch.zeros(batch_shape, dtype=torch.long, device=particles.device)
+        if observation is None:
+            return _with_derived(particles, lw, zeros, collapses)
+        self._check_observation(observation, lw)
+        return self._update(FilterState(particles, lw, zeros, collapses), observation,
+                            uniform=not lw.requires_grad)
 
     def reset(self, state: FilterState, mask: Tensor, observation: Tensor | None = None,
               generator: torch.Generator | None = None) -> FilterState:
@@ -183,58 +234,156 @@ class ParticleFilter(nn.Module):
             return state
         obs_rows = None
         if observation is not None:
-            if observation.shape[: len(batch_shape)] != batch_shape:
-                raise ValueError(f"observation shape {tuple(observation.shape)} does not match the "
-                                 f"filter's batch shape {tuple(batch_shape)}")
+            self._check_observation(observation, state.log_weights)
             obs_rows = observation.reshape(batch_shape.numel(), *observation.shape[len(batch_shape):])[rows]
         fresh = self.init((rows.numel(),), observation=obs_rows, generator=generator)
-        out = []
-        for old, new in zip(state, fresh):
+
+        def merge(old: Tensor, new: Tensor) -> Tensor:
             flat = old.reshape(batch_shape.numel(), *old.shape[len(batch_shape):]).clone()
             flat[rows] = new.to(flat.dtype)
-            out.append(flat.reshape(old.shape))
-        return FilterState(*out)
+            return flat.reshape(old.shape)
+
+        merged = [merge(old, new) for old, new in zip(state, fresh)]
+        if state.weights is not None and state.ess is not None:
+            merged += [merge(state.weights, fresh.weights), merge(state.ess, fresh.ess)]
+        return FilterState(*merged)
 
     # ------------------------------------------------------------------------------------------
     def step(self, state: FilterState, observation: Tensor | None, control: Tensor | None = None,
              generator: torch.Generator | None = None) -> FilterState:
         """One filter step: maybe resample, predict with ``control [*B, C]``, weight by
         ``observation [*B, Z]`` (``None``: predict only)."""
-        state, uniform = self._maybe_resample(state, generator)
-        particles = self.model.propagate(state.particles, control, generator=generator)
-        state = state._replace(particles=particles)
-        return state if observation is None else self._update(state, observation, uniform=uniform)
+        if observation is not None:
+            self._check_observation(observation, state.log_weights)
+        failed, control = self._failed_controls(control, state.log_weights.shape[:-1])
+        chunks = self._chunks(state, observation, control)
+        if chunks is not None:
+            new = self._step_in_chunks(state, chunks, generator)
+        else:
+            resampled, uniform = self._maybe_resample(state, generator)
+            new = self._predict_and_weight(resampled, uniform, observation, control, generator)
+        return new if failed is None else self._keep_rows(state, new, failed)
 
     def update(self, state: FilterState, observation: Tensor) -> FilterState:
         """Weight by ``log p(z | s)``, normalise, accumulate the evidence, handle collapse."""
+        self._check_observation(observation, state.log_weights)
         return self._update(state, observation, uniform=False)
+
+    def maybe_resample(self, state: FilterState, generator: torch.Generator | None = None) -> FilterState:
+        """Resample the rows whose ESS is below ``ess_threshold * N``; keep the others as they are."""
+        return self._maybe_resample(state, generator)[0]
+
+    # -- the steps of a step -------------------------------------------------------------------
+    @staticmethod
+    def _check_observation(observation: Tensor, log_weights: Tensor) -> None:
+        batch_shape = log_weights.shape[:-1]
+        if observation.shape[: len(batch_shape)] != batch_shape:
+            raise ValueError(f"observation shape {tuple(observation.shape)} does not match the "
+                             f"filter's batch shape {tuple(batch_shape)} (log-weights {tuple(log_weights.shape)})")
+
+    @staticmethod
+    def _failed_controls(control, batch_shape: torch.Size) -> tuple[Tensor | None, Tensor | None]:
+        """``(rows [*B] whose control has a NaN or inf, the control with those entries zeroed)``;
+        ``(None, control)`` when every control is finite (or there is no control tensor)."""
+        if not isinstance(control, Tensor) or not control.is_floating_point():
+            return None, control
+        finite = torch.isfinite(control)
+        if bool(finite.all()):
+            return None, control
+        rows = ~finite.all(-1) if control.dim() > 0 else ~finite
+        if rows.shape != batch_shape[: rows.dim()]:  # a control shared by every row, or shaped otherwise
+            rows = (~finite).any().expand(batch_shape)
+        rows = rows.reshape(*rows.shape, *([1] * (len(batch_shape) - rows.dim()))).expand(batch_shape)
+        return rows, torch.where(finite, control, torch.zeros_like(control))
+
+    def _maybe_resample(self, state: FilterState, generator: torch.Generator | None) -> tuple[FilterState, bool]:
+        """The state with its rows below the ESS threshold resampled, and whether every row now has
+        exactly uniform gradient-free weights.
+
+        Only the rows that need it are drawn for (the scheme's random draws are theirs alone), the same
+        way in every gradient mode, so that ``"stop_gradient"`` and ``None`` give the same forward pass
+        for the same generator.
+        """
+        if self.ess_threshold <= 0.0:
+            return state, False
+        weights, ess = _derived(state)
+        need = ess < self.ess_threshold * self.num_particles
+        count = int(need.sum())
+        if count == 0:
+            return state, False
+        every_row = count == need.numel()
+        ancestors = self._ancestors(state.log_weights, weights, need, every_row, generator)
+        log_weights = self._resampled_log_weights(state.log_weights, ancestors, need)
+        particles = _gather_particles(state.particles, ancestors)
+        uniform = every_row and not log_weights.requires_grad and self.gradient != "soft"
+        return FilterState(particles, log_weights, state.log_evidence, state.collapses), uniform
+
+    def _soft_proposal(self, log_weights: Tensor) -> Tensor:
+        """Soft resampling's ``log q = log(alpha w + (1 - alpha) / N)`` (detached), ``[*B, N]``."""
+        n, alpha = self.num_particles, self.soft_alpha
+        floor = math.log((1.0 - alpha) / n) if alpha < 1.0 else -math.inf
+        return torch.logaddexp(log_weights.detach() + math.log(alpha), torch.full_like(log_weights, floor))
+
+    def _ancestors(self, log_weights: Tensor, weights: Tensor, need: Tensor, every_row: bool,
+                   generator: torch.Generator | None) -> Tensor:
+        """Ancestors ``[*B, N]``: the scheme's draws in the rows that ``need [*B]`` it, the identity elsewhere.
+
+        The scheme reads the state's ``weights`` (float32, floored at exp(-80) ~ 1e-35; it builds its
+        CDF in float64, so counts and the never-index-N guarantee are those of exact weights), or soft
+        resampling's proposal.
+        """
+        n = self.num_particles
+        if self.gradient == "soft":
+            scheme, weights = self._resample, self._soft_proposal(log_weights)
+        else:
+            scheme = self._resample_weights
+        if every_row:
+            return scheme(weights, generator)
+        rows = need.reshape(-1).nonzero().squeeze(-1)
+        drawn = scheme(weights.reshape(-1, n).index_select(0, rows), generator)
+        identity = torch.arange(n, device=drawn.device).expand(need.numel(), n).clone()
+        return identity.index_put_((rows,), drawn).reshape(need.shape + (n,))
+
+    def _resampled_log_weights(self, log_weights: Tensor, ancestors: Tensor, need: Tensor) -> Tensor:
+        """The log-weights after resampling: ``-log N``, reweighted by soft resampling's ``w / q`` or
+        carrying the stop-gradient correction; those of the rows kept, unchanged."""
+        n = self.num_particles
+        if self.gradient == "soft":
+            picked = log_weights.gather(-1, ancestors) - self._soft_proposal(log_weights).gather(-1, ancestors)
+            new = _resampling.normalise(picked)
+        elif self.gradient == "stop_gradient" and torch.is_grad_enabled() and log_weights.requires_grad:
+            picked = log_weights.gather(-1, ancestors)
+            new = -math.log(n) + picked - picked.detach()
+        else:
+            new = -math.log(n)
+        return torch.where(need.unsqueeze(-1), new, log_weights)
+
+    def _predict_and_weight(self, state: FilterState, uniform: bool, observation: Tensor | None,
+                            control, generator: torch.Generator | None) -> FilterState:
+        particles = self.model.propagate(state.particles, control, generator=generator)
+        if observation is None:
+            return FilterState(particles, *state[1:], state.weights, state.ess)
+        return self._update(state._replace(particles=particles), observation, uniform=uniform)
 
     def _update(self, state: FilterState, observation: Tensor, uniform: bool) -> FilterState:
         """``uniform``: every row's log-weights are exactly ``-log N`` with no gradient (just resampled),
         so ``log w + log p(z | s)`` need not be formed: only the evidence increment shifts."""
         particles, lw = state.particles, state.log_weights
-        batch_shape = lw.shape[:-1]
-        if observation.shape[: len(batch_shape)] != batch_shape:
-            raise ValueError(f"observation shape {tuple(observation.shape)} does not match the "
-                             f"filter's batch shape {tuple(batch_shape)} (particles {tuple(particles.shape)})")
         ll = self.model.log_likelihood(observation.to(particles.dtype), particles)
         if ll.shape != lw.shape:
             raise ValueError(f"log-likelihood has shape {tuple(ll.shape)}, expected {tuple(lw.shape)}")
         floor = self._collapse_floor(ll.dtype)
-        needs_grad = torch.is_grad_enabled() and (ll.requires_grad or lw.requires_grad)
-        if not needs_grad:
+        if not (torch.is_grad_enabled() and (ll.requires_grad or lw.requires_grad)):
             # Fast path: one logsumexp. A finite normaliser proves there is no NaN / +inf / all -inf;
             # and since the weights sum to 1, increment <= max log-likelihood, so increment >= floor
             # proves that no row collapsed.
             shift = -math.log(self.num_particles) if uniform else 0.0
-            fast = self._normalise(ll if uniform else lw + ll, floor - shift)
-            if fast is not None:
-                new_lw, increment = fast
-                if uniform:
-                    increment = increment + shift
-                self._cache = None
-                self._weights_ess(new_lw, remember=True)
-                return FilterState(particles, new_lw, state.log_evidence + increment, state.collapses)
+            joint = ll if uniform else lw + ll
+            lse = self._log_normaliser(joint, floor - shift)
+            if lse is not None:
+                new_lw = joint - lse if uniform else joint.sub_(lse)  # in place only on the filter's own tensor
+                increment = lse.squeeze(-1) + shift if uniform else lse.squeeze(-1)
+                return _with_derived(particles, new_lw, state.log_evidence + increment, state.collapses)
         # NaN (and +inf) likelihoods count as impossible; the safe value keeps gradients NaN-free.
         bad = torch.isnan(ll) | (ll == math.inf)
         ll = torch.where(bad, torch.full_like(ll, -math.inf), ll)
@@ -243,109 +392,90 @@ class ParticleFilter(nn.Module):
         collapsed = ~torch.isfinite(increment) | ~(ll.detach().amax(-1) >= floor)
         safe_inc = torch.where(collapsed, torch.zeros_like(increment), increment)
         new_lw = torch.where(collapsed.unsqueeze(-1), lw, joint - safe_inc.unsqueeze(-1))
-        self._cache = None
-        if not new_lw.requires_grad:
-            self._weights_ess(new_lw, remember=True)
-        return FilterState(particles, new_lw, state.log_evidence + safe_inc,
-                           state.collapses + collapsed.long())
+        return _with_derived(particles, new_lw, state.log_evidence + safe_inc, state.collapses + collapsed.long())
 
     def _collapse_floor(self, dtype: torch.dtype) -> float:
         if self.collapse_log_likelihood is not None:
             return float(self.collapse_log_likelihood)
         return math.log(torch.finfo(torch.float64).tiny) if dtype.is_floating_point else -math.inf
 
-    def _weights_ess(self, log_weights: Tensor, remember: bool = False) -> tuple[Tensor, Tensor, Tensor]:
-        """``(w, sum w, ESS)`` with ``w = exp(max(lw, floor))`` (detached; ``[*B, N]``, ``[*B, 1]``,
-        ``[*B]``), reused from the last state this filter made when ``log_weights`` is its tensor."""
-        cache = self._cache
-        if cache is not None and cache[0] is log_weights and cache[4] == log_weights._version:
-            return cache[1], cache[2], cache[3]
-        w = log_weights.detach().clamp_min(_LOG_FLOOR).exp()
-        total = w.sum(-1, keepdim=True)
-        ess = total.squeeze(-1).square() / (w * w).sum(-1)
-        if remember:
-            self._cache = (log_weights, w, total, ess, log_weights._version)  # in-place edits invalidate
-        return w, total, ess
+    @staticmethod
+    def _keep_rows(old: FilterState, new: FilterState, rows: Tensor) -> FilterState:
+        """``new``, except that ``rows [*B]`` keep ``old``'s cloud and evidence and count one collapse."""
+        def pick(a: Tensor, b: Tensor) -> Tensor:
+            return torch.where(rows.reshape(*rows.shape, *([1] * (a.dim() - rows.dim()))), a, b)
 
-    def maybe_resample(self, state: FilterState, generator: torch.Generator | None = None) -> FilterState:
-        """Resample the rows whose ESS is below ``ess_threshold * N``; keep the others as they are."""
-        return self._maybe_resample(state, generator)[0]
+        kept = [pick(a, b) for a, b in zip((*old[:3], *_derived(old)), (*new[:3], *_derived(new)))]
+        return FilterState(*kept[:3], torch.where(rows, old.collapses + 1, new.collapses), *kept[3:])
 
-    def _maybe_resample(self, state: FilterState, generator: torch.Generator | None) -> tuple[FilterState, bool]:
-        """The resampled state, and whether every row now has exactly uniform gradient-free weights.
+    # -- chunks of rows ------------------------------------------------------------------------
+    def _env_dims(self, batch: torch.Size) -> int:
+        """How many leading dims of the filter batch are env rows (those before the model's ``batch_shape``)."""
+        inner = tuple(getattr(self.model, "batch_shape", ()))
+        if len(inner) > len(batch) or batch[len(batch) - len(inner):] != inner:
+            return len(batch)
+        return len(batch) - len(inner)
 
-        Only the rows that need it are resampled (the scheme's work, and its random draws, are for
-        those rows alone), the same way in every gradient mode, so that ``"stop_gradient"`` and
-        ``None`` give the same forward pass for the same generator.
-        """
-        if self.ess_threshold <= 0.0:
-            return state, False
-        particles, lw = state.particles, state.log_weights
-        n = self.num_particles
-        w, _, ess = self._weights_ess(lw)
-        need = ess < self.ess_threshold * n
-        num_need = int(need.sum())
-        if num_need == 0:
-            return state, False
-        every_row = num_need == need.numel()
-        rows = None if every_row else need.reshape(-1).nonzero().squeeze(-1)
+    def _chunks(self, state: FilterState, observation: Tensor | None, control) -> list[tuple] | None:
+        """``[(state, observation, control)]`` for consecutive chunks of the env rows, flattened; ``None``
+        when one chunk would hold them all, when a gradient may be needed (chunks are written in place),
+        or when the control is not shaped per row."""
+        batch = state.log_weights.shape[:-1]
+        outer = batch[: self._env_dims(batch)]
+        rows = outer.numel()
+        # A multiple of 16 rows: torch draws normals in blocks of 16, so noise drawn chunk by chunk is the
+        # noise of one draw for the whole batch.
+        size = max(16, CHUNK_PARTICLES // max(1, batch[len(outer):].numel() * self.num_particles) // 16 * 16)
+        shaped = control is None or (isinstance(control, Tensor) and control.shape[: len(outer)] == outer)
+        params = self.model.parameters() if isinstance(self.model, nn.Module) else ()
+        grad = torch.is_grad_enabled() and any(
+            isinstance(t, Tensor) and t.requires_grad for t in (*state, observation, control, *params))
+        if rows <= size or not shaped or grad:
+            return None
 
-        def ancestors(scheme, weights):  # [*B, N] or, for a subset of rows, [R, N]
-            return scheme(weights if rows is None else weights.reshape(-1, n).index_select(0, rows), generator)
+        def pieces(t: Tensor | None) -> list:
+            flat = None if t is None else t.reshape(rows, *t.shape[len(outer):])
+            return [None if t is None else flat[i:i + size] for i in range(0, rows, size)]
 
-        soft = self.gradient == "soft"
-        track_grad = (self.gradient == "stop_gradient" and torch.is_grad_enabled() and lw.requires_grad)
-        if soft:
-            log_q = torch.logaddexp(lw.detach() + math.log(self.soft_alpha),
-                                    torch.full_like(lw, math.log((1.0 - self.soft_alpha) / n))
-                                    if self.soft_alpha < 1.0 else torch.full_like(lw, -math.inf))
-            idx = ancestors(self._resample, log_q)
-        else:
-            # The weights this filter already holds (float32, clamped at exp(-80) ~ 1e-35): the CDF
-            # is still built in float64, so counts and the never-index-N guarantee are unchanged.
-            idx = ancestors(self._resample_weights, w)
-        if rows is not None and not soft and not track_grad and particles.transpose(-1, -2).is_contiguous():
-            return self._resample_rows(state, idx, rows, need), False
-        if rows is not None:  # expand to every row: identity ancestry for the rows that keep theirs
-            full = torch.arange(n, device=idx.device).expand(need.numel(), n).clone()
-            idx = full.index_put((rows,), idx).reshape(lw.shape)
-        if soft:
-            new_lw = _resampling.normalise(lw.gather(-1, idx) - log_q.gather(-1, idx))
-        elif track_grad:
-            picked = lw.gather(-1, idx)
-            new_lw = -math.log(n) + picked - picked.detach()
-        else:
-            new_lw = lw.new_full(lw.shape, -math.log(n))
-        if rows is not None:
-            new_lw = torch.where(need.unsqueeze(-1), new_lw, lw)
-        uniform = every_row and not soft and not track_grad
-        return state._replace(particles=_gather_particles(particles, idx), log_weights=new_lw), uniform
+        fields = [pieces(t) for t in (*state, state.weights, state.ess, observation, control)]
+        return [(FilterState(*f[:6]), *f[6:]) for f in zip(*fields)]
 
-    def _resample_rows(self, state: FilterState, idx: Tensor, rows: Tensor, need: Tensor) -> FilterState:
-        """Gradient-free: gather new clouds for ``rows`` only (ancestors ``idx [R, N]``); copy the others."""
-        particles, lw = state.particles, state.log_weights
-        n, d = self.num_particles, particles.shape[-1]
-        batch = lw.shape[:-1]
-        store = particles.transpose(-1, -2).reshape(-1, d, n)  # [B, D, N] view (particle-last layout)
-        picked = store.index_select(0, rows).gather(-1, idx.unsqueeze(-2).expand(idx.shape[0], d, n))
-        new_store = store.index_put((rows,), picked)
-        new_lw = lw.masked_fill(need.unsqueeze(-1), -math.log(n))
-        return state._replace(particles=new_store.reshape(*batch, d, n).transpose(-1, -2),
-                              log_weights=new_lw)
+    def _step_in_chunks(self, state: FilterState, chunks: list[tuple], generator) -> FilterState:
+        """A gradient-free step, chunk by chunk, each chunk's results written into the new state's tensors
+        as soon as they are made (no full-size temporary). Every chunk is resampled before any is
+        predicted, so the random draws come in the order of an unchunked step."""
+        batch = state.log_weights.shape[:-1]
+        outer = batch[: self._env_dims(batch)]
+        flat = [t.reshape(outer.numel(), *t.shape[len(outer):]) for t in state]
+        out = [_empty_like_layout(t) for t in (*flat, flat[1], flat[2])]  # the stored fields, weights, ess
+        sources, uniform, start = [], True, 0
+        for chunk, _, _ in chunks:
+            rows = slice(start, start + chunk.log_weights.shape[0])
+            resampled, flag = self._maybe_resample(chunk, generator)
+            uniform &= flag
+            if resampled is not chunk:  # park the resampled rows in the new state's tensors
+                out[0][rows].copy_(resampled.particles)
+                out[1][rows].copy_(resampled.log_weights)
+                resampled = FilterState(out[0][rows], out[1][rows], *chunk[2:])
+            sources.append((rows, resampled))
+            start = rows.stop
+        for (rows, source), (_, observation, control) in zip(sources, chunks):
+            new = self._predict_and_weight(source, uniform, observation, control, generator)
+            for buffer, value in zip(out, (*new, *_derived(new))):
+                buffer[rows].copy_(value)
+        return FilterState(*(t.reshape(*outer, *t.shape[1:]) for t in out))
 
     # ------------------------------------------------------------------------------------------
     @staticmethod
     def weights(state: FilterState) -> Tensor:
-        """Normalised linear weights ``[*B, N]`` (log-weights clamped first: no denormal slow path)."""
-        return state.log_weights.clamp_min(_LOG_FLOOR).exp()
+        """Normalised linear weights ``[*B, N]`` (log-weights floored first: no denormal slow path),
+        with gradients to the log-weights; ``state.weights`` is their detached value."""
+        return state.log_weights.clamp_min(_resampling.LOG_WEIGHT_FLOOR).exp()
 
     def _normalised_weights(self, state: FilterState) -> Tensor:
         lw = state.log_weights
-        if torch.is_grad_enabled() and lw.requires_grad:
-            w = lw.clamp_min(_LOG_FLOOR).exp()
-            return w / w.sum(-1, keepdim=True)
-        w, total, _ = self._weights_ess(lw)
-        return w / total
+        w = self.weights(state) if torch.is_grad_enabled() and lw.requires_grad else _derived(state)[0]
+        return w / w.sum(-1, keepdim=True)
 
     def estimate(self, state: FilterState) -> Tensor:
         """The model's point estimate (weighted mean by default) ``[*B, D]``."""
@@ -353,12 +483,12 @@ class ParticleFilter(nn.Module):
         if (type(self.model).estimate is StateSpaceModel.estimate and particles.dim() >= 2
                 and not (torch.is_grad_enabled() and (lw.requires_grad or particles.requires_grad))):
             # The default weighted mean: normalise the [*B, D] result instead of the [*B, N] weights.
-            w, total, _ = self._weights_ess(lw)
-            return (w.unsqueeze(-2).to(particles.dtype) @ particles).squeeze(-2) / total
+            w = _derived(state)[0]
+            return (w.unsqueeze(-2).to(particles.dtype) @ particles).squeeze(-2) / w.sum(-1, keepdim=True)
         return self.model.estimate(particles, self._normalised_weights(state))
 
     def covariance(self, state: FilterState) -> Tensor:
-        """Weighted covariance of the particles ``[*B, D, D]``."""
+        """Weighted covariance of the particles ``[*B, D, D]``: ``sum_i w_i (s_i - m)(s_i - m)^T``."""
         w = self._normalised_weights(state)
         mean = (w.unsqueeze(-1) * state.particles).sum(-2, keepdim=True)
         centred = state.particles - mean
@@ -366,8 +496,9 @@ class ParticleFilter(nn.Module):
 
     @staticmethod
     def ess(state: FilterState) -> Tensor:
-        """Effective sample size ``[*B]``."""
-        return _resampling.effective_sample_size(state.log_weights)
+        """Effective sample size ``[*B]``: the one the next step's resampling decision reads
+        (:func:`torchpf.resampling.effective_sample_size` of the log-weights, up to round-off)."""
+        return _derived(state)[1]
 
     def run(self, observations: Tensor, controls: Tensor | None = None,
             generator: torch.Generator | None = None, batch_shape: Sequence[int] | None = None):

@@ -22,6 +22,8 @@ which the filter calls with the weights it already holds; :func:`get_from_weight
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -39,14 +41,30 @@ def normalise(log_weights: Tensor) -> Tensor:
     return log_weights - lse
 
 
+# Linear weights are floored at exp(-80) ~ 1.8e-35: float32's exp() slows down sharply in the denormal
+# range below about exp(-87), and a weight that small changes no sum of N of them.
+LOG_WEIGHT_FLOOR = -80.0
+
+
+def linear_weights(log_weights: Tensor) -> Tensor:
+    """``exp(max(lw, -80))`` of normalised log-weights ``[*B, N]``: the linear weights (summing to 1 up to
+    round-off) that the ESS, the estimate and the resampling schemes read."""
+    return log_weights.clamp_min(LOG_WEIGHT_FLOOR).exp_()
+
+
+def ess_from_weights(weights: Tensor) -> Tensor:
+    """ESS ``= (sum w)^2 / sum(w^2)`` of non-negative linear weights ``[*B, N]`` -> ``[*B]`` (any scale)."""
+    return weights.sum(-1).square() / (weights * weights).sum(-1)
+
+
 def effective_sample_size(log_weights: Tensor) -> Tensor:
     """ESS ``= 1 / sum(w^2)`` of (possibly unnormalised) log-weights ``[*B, N]`` -> ``[*B]``.
 
-    Computed as ``exp(2 logsumexp(lw) - logsumexp(2 lw))``: invariant to adding a constant, finite
+    The log-weights are normalised first, then :func:`ess_from_weights` of :func:`linear_weights`: the
+    definition the particle filter's resampling decision uses. Invariant to adding a constant, finite
     for log-weights near ``-1e4`` in float32, and ``N`` (uniform) for a row of all ``-inf``.
     """
-    lw = normalise(log_weights)
-    return torch.exp(-torch.logsumexp(2.0 * lw, dim=-1))
+    return ess_from_weights(linear_weights(normalise(log_weights)))
 
 
 def _weights64(log_weights: Tensor) -> Tensor:
@@ -58,11 +76,11 @@ def _cdf(weights: Tensor) -> Tensor:
     Rows whose total is not positive and finite are made uniform (they resample uniformly)."""
     cdf = torch.cumsum(weights.detach(), dim=-1, dtype=torch.float64)
     total = cdf[..., -1:]
-    bad = ~(total > 0) | ~torch.isfinite(total)
-    if bool(bad.any()):
+    good = (total > 0) & (total < math.inf)  # NaN fails both
+    if not bool(good.all()):
         n = weights.shape[-1]
         ramp = torch.arange(1, n + 1, dtype=torch.float64, device=cdf.device)
-        cdf = torch.where(bad, ramp, cdf)
+        cdf = torch.where(good, cdf, ramp)
     return cdf
 
 
@@ -99,7 +117,7 @@ def systematic_from_weights(weights: Tensor, generator: torch.Generator | None =
     n = weights.shape[-1]
     cdf = _cdf(weights)
     v = (1.0 - _uniform((*weights.shape[:-1], 1), weights.device, generator)) * _BELOW_ONE
-    ends = torch.addcdiv(v, cdf, cdf[..., -1:], value=float(n)).long()
+    ends = torch.addcdiv(v, cdf, cdf[..., -1:].clone(), value=float(n), out=cdf).long()
     ends[..., -1] = n
     return _indices_from_counts_end(ends)
 

@@ -109,6 +109,19 @@ def _flat_transforms(transform: Transform):
         yield transform
 
 
+def _shaped(t: Tensor, shape) -> Tensor:
+    """``t.reshape(shape)``, or ``t`` itself when it has that shape already (no op at all)."""
+    return t if t.shape == shape else t.reshape(shape)
+
+
+def _zeros_like_layout(like: Tensor, shape: tuple) -> Tensor:
+    """Zeros of ``shape`` (the leading dim may differ from ``like``'s), particle-last in memory (``[..., D, N]``
+    behind a ``[..., N, D]`` view) when ``like`` is."""
+    if like.dim() >= 2 and not like.is_contiguous() and like.transpose(-1, -2).is_contiguous():
+        return like.new_zeros((*shape[:-2], shape[-1], shape[-2])).transpose(-1, -2)
+    return like.new_zeros(shape)
+
+
 def _same_device(generator: torch.Generator, device: torch.device) -> bool:
     return generator.device.type == device.type and (device.index is None or generator.device.index == device.index)
 
@@ -322,28 +335,30 @@ class _FilterTransform(Transform):
         if any(v is None for v in values):
             return None
         fb = tensordict.batch_size + model.batch_shape
-        return self.state_class(*(v.reshape(fb) if f in self.diagnostic_fields else v
+        return self.state_class(*(_shaped(v, fb) if f in self.diagnostic_fields else v
                                   for f, v in zip(self.state_class._fields, values)))
 
     def _write(self, td: TensorDictBase, state, model, flt) -> TensorDictBase:
         diag = self._diag_shape(td.batch_size, model)
         for field, value in zip(self.state_class._fields, state):
-            td.set(self._key(field), value.reshape(diag) if field in self.diagnostic_fields else value)
+            td.set(self._key(field), _shaped(value, diag) if field in self.diagnostic_fields else value)
         for name, value in self._diagnostics(state).items():
-            td.set((self.prefix, name), value.reshape(diag))
+            td.set((self.prefix, name), _shaped(value, diag))
+        raw = self._raw(td)
+        td.set(self.measurement_key, raw)
+        td.set(self.out_key, _shaped(self._output(model, flt.estimate(state), raw.dtype), raw.shape))
+        return td
+
+    def _raw(self, td: TensorDictBase) -> Tensor:
         raw = td.get(self.out_key, None)
         if raw is None:
             self._missing(td, "out_key", self.out_key)
-        estimate = model.output(flt.estimate(state)).to(raw.dtype)
-        td.set(self.measurement_key, raw)
-        td.set(self.out_key, estimate.reshape(raw.shape))
-        return td
+        return raw
 
-    def _blank_state(self, batch: torch.Size, model, device):
-        fields = self._state_fields(model)
-        fb = batch + model.batch_shape
-        return self.state_class(*(torch.zeros(*fb, *fields[f][0], dtype=fields[f][1], device=device)
-                                  for f in self.state_class._fields))
+    @staticmethod
+    def _output(model, estimate: Tensor, dtype: torch.dtype) -> Tensor:
+        out = model.output(estimate)
+        return out if out.dtype == dtype else out.to(dtype)
 
     def _missing(self, td: TensorDictBase, role: str, key) -> None:
         raise ValueError(f"{type(self).__name__}: {role} {key!r} is not in the env's output (keys: "
@@ -365,16 +380,49 @@ class _FilterTransform(Transform):
         if reset is None or bool(reset.all()):
             state = flt.init(batch + model.batch_shape, observation=observation, generator=gen)
             return self._write(tensordict_reset, state, model, flt)
-        # Partial reset: fresh rows are drawn for the masked envs only. TorchRL's maybe_reset passes
-        # the "_reset" mask alone (no state): the other rows then get a blank placeholder, which
-        # TorchRL replaces with those rows' previous values when it merges the reset output back.
+        env_mask = _shaped(reset, batch)
         old = self._read_state(tensordict, model)
-        if old is None:
-            old = self._blank_state(batch, model, observation.device)
-        env_mask = reset.reshape(batch)
-        mask = env_mask.reshape(*batch, *([1] * len(model.batch_shape))).expand(batch + model.batch_shape)
-        state = flt.reset(old, mask, observation=observation, generator=gen)
-        return self._write(tensordict_reset, state, model, flt)
+        if old is not None:  # the state was passed in: the rows not reset are kept bit for bit
+            mask = env_mask.reshape(*batch, *([1] * len(model.batch_shape))).expand(batch + model.batch_shape)
+            state = flt.reset(old, mask, observation=observation, generator=gen)
+            return self._write(tensordict_reset, state, model, flt)
+        return self._write_fresh_rows(tensordict_reset, env_mask, observation, model, flt, gen)
+
+    def _write_fresh_rows(self, td: TensorDictBase, env_mask: Tensor, observation: Tensor, model, flt,
+                          generator) -> TensorDictBase:
+        """A partial reset given the ``_reset`` mask alone (TorchRL's ``maybe_reset``): fresh filters are drawn
+        and weighted for the masked envs only, as :meth:`ParticleFilter.reset` draws them, and only their
+        outputs are computed. The other rows are zero placeholders, which TorchRL replaces with those rows'
+        previous values when it merges the reset output back (no copy of the whole state is made here)."""
+        batch, inner = td.batch_size, model.batch_shape
+        n_env, per_env = batch.numel(), inner.numel()
+        rows = _shaped(env_mask, (n_env,)).nonzero().squeeze(-1)  # [k] env rows
+        k = rows.numel()
+        flat_obs = _shaped(observation, (n_env * per_env, *observation.shape[len(batch) + len(inner):]))
+        filter_rows = rows if not len(inner) else (
+            rows.unsqueeze(-1) * per_env + torch.arange(per_env, device=rows.device)).reshape(-1)
+        fresh = flt.init((k * per_env,), observation=flat_obs.index_select(0, filter_rows), generator=generator)
+
+        def place(key, value: Tensor, shape) -> None:  # [k * per_env, ...] -> [*B, *shape], zeros elsewhere
+            value = _shaped(value, (k, *shape))
+            full = _zeros_like_layout(value, (n_env, *shape))
+            td.set(key, _shaped(full.index_copy_(0, rows, value), (*batch, *shape)))
+
+        diag = self._diag_shape(torch.Size(), model)
+        for field, value in zip(self.state_class._fields, fresh):
+            place(self._key(field), value, diag if field in self.diagnostic_fields else (*inner, *value.shape[1:]))
+        for name, value in self._diagnostics(fresh).items():
+            place((self.prefix, name), value, diag)
+        raw = self._raw(td)
+        estimate = self._fresh_estimate(flt, fresh)
+        estimate = self._output(model, _shaped(estimate, (k, *inner, *estimate.shape[1:])), raw.dtype)
+        td.set(self.measurement_key, raw)
+        place(self.out_key, estimate, raw.shape[len(batch):])
+        return td
+
+    def _fresh_estimate(self, flt, state) -> Tensor:
+        """The estimate of a state fresh from ``flt.init``."""
+        return flt.estimate(state)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         model, flt = self._resolve()
@@ -477,6 +525,12 @@ resampling='systematic', ess_threshold=0.5, measurement_key='measurement', prefi
 
     def _diagnostics_names(self):
         return ("ess",)
+
+    def _fresh_estimate(self, flt, state) -> Tensor:
+        # The weighted mean is taken over a row-major copy of the fresh particles: the summation order (so the
+        # round-off) of a fresh row's estimate is then the one ParticleFilter.reset gives over a zero placeholder.
+        particles = state.particles.contiguous()
+        return flt.estimate(FilterState(particles, *state[1:], weights=state.weights, ess=state.ess))
 
     def _diagnostics(self, state):
         return {"ess": ParticleFilter.ess(state)}
