@@ -3,7 +3,7 @@
 # same name, underscores as dashes (--total-frames). The comment after a key is its --help text.
 seed: 0                      # seed of torch, numpy, Python, the env and the filter
 device: cpu                  # cpu | cuda | cuda:N: env, filter and networks (replay stays in CPU memory)
-threads: 1                   # torch CPU threads (0: torch's default); small nets run fastest on 1
+threads: 1                   # torch CPU threads (0: an even share of torch's default among the runs on the machine); small nets run fastest on 1
 
 env:
   task: grid                 # grid (GridNavEnv) | car (CarEnv)

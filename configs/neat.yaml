@@ -12,7 +12,7 @@ max_generations: 40          # the paper's upper bound on --generations
 episodes_per_genome: 3       # a genome's fitness is its mean return over this many episodes (own noise draws)
 dtype: float64               # of the batched networks
 device: cpu
-threads: 1                   # torch CPU threads (0: torch's default); the per-step tensors are small
+threads: 1                   # torch CPU threads (0: an even share of torch's default among the runs on the machine); the per-step tensors are small
 seed: 0
 # the winner re-tested after training, at the training noise and at this higher noise
 retest_angle_noise: 30.0     # deg

@@ -20,7 +20,7 @@ grid_points: 51              # the estimate is snapped to the nearest of 51 x 51
 node_index: false            # add the next-node index to the table's state: Q [51, 51, K, A]
 seed: 0
 device: cpu
-threads: 0                   # torch CPU threads; 0: torch's default (one per core); 1 is steadier on a shared machine
+threads: 0                   # torch CPU threads; 0: torch's default shared evenly among the qtable runs on the machine
 eval_episodes: 2000          # fresh noisy greedy episodes for the final success rate (>= 1000)
 eval_seed_offset: 1000003    # evaluation seeds = training seed + this (fresh noise, never the training draws)
 checkpoint_every: 5000       # episodes between checkpoints

@@ -78,7 +78,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from envs.grid import as_batch_size, read_state
-from envs.tracks import Track
+from envs.tracks import Track, constant
 from envs.tracks import _cfg as _track_cfg
 from torchpf.models import (
     AdditiveGaussianDynamics,
@@ -203,6 +203,15 @@ class CarEnv(EnvBase):
         corner = torch.tensor([45.0, 135.0, 225.0, 315.0], device=dev).deg2rad()
         self._corner_angles = corner
         self._corner_radius = self.car_size / 2.0 * math.sqrt(2.0)
+        # the step's lookup tables: (turn rad, speed change px) of each action; the heading (deg -> rad) and
+        # speed columns' scale; the car's centre and four corners as (angle from the heading, radius)
+        turn32 = torch.tensor(self.turn, dtype=torch.float32).item()
+        self._controls = torch.tensor([[turn32, 0.0], [-turn32, 0.0], [0.0, -self.speed_step],
+                                       [0.0, self.speed_step]], dtype=torch.float32, device=dev)
+        self._heading_speed_scale = torch.tensor([math.pi / 180.0, 1.0], dtype=torch.float32, device=dev)
+        self._footprint_angles = torch.cat([corner.new_zeros(1), corner])
+        radius = torch.tensor(self._corner_radius, dtype=torch.float32).item()
+        self._footprint_radius = torch.tensor([0.0] + [radius] * 4, dtype=torch.float32, device=dev)
 
         x0 = torch.tensor([self.start[0]], device=dev)
         y0 = torch.tensor([self.start[1]], device=dev)
@@ -257,33 +266,35 @@ class CarEnv(EnvBase):
             a = a + math.radians(angle_noise) * torch.randn(a.shape, generator=self.generator, device=a.device)
         return self.track.cast(x.unsqueeze(-1), y.unsqueeze(-1), a, self.max_length)
 
-    def _readings(self, x: Tensor, y: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
-        """(noisy, true) readings ``[*B, 5]`` at poses ``[*B]`` (heading in rad)."""
-        if self.angle_noise > 0:  # the true and the perturbed rays in one batched cast
-            a = h.unsqueeze(-1) + self.radar_angles
-            a_noisy = a + math.radians(self.angle_noise) * torch.randn(a.shape, generator=self.generator,
-                                                                       device=a.device)
-            both = self.track.cast(x.unsqueeze(-1), y.unsqueeze(-1), torch.cat([a, a_noisy], -1), self.max_length)
-            true, noisy = both[..., :5], both[..., 5:]
-        else:
-            true = noisy = self.cast(x, y, h)
+    def _ray_angles(self, h: Tensor) -> Tensor:
+        """The radars' directions ``[*B, 5]`` at headings ``h [*B]`` (rad), then, with angle noise, the
+        perturbed ones (``[*B, 10]``: the true and the noisy rays are cast together)."""
+        a = h.unsqueeze(-1) + self.radar_angles
+        if self.angle_noise > 0:
+            noise = torch.randn(a.shape, generator=self.generator, device=a.device)
+            a = torch.cat([a, a + noise.mul_(constant(math.radians(self.angle_noise), a.dtype, a.device))], -1)
+        return a
+
+    def _readings(self, lengths: Tensor) -> tuple[Tensor, Tensor]:
+        """(noisy, true) readings ``[*B, 5]`` from the cast of :meth:`_ray_angles`."""
+        true = lengths[..., :5]
+        noisy = lengths[..., 5:] if self.angle_noise > 0 else true
         if self.distance_noise > 0:
-            noisy = noisy + self.distance_noise * torch.randn(noisy.shape, generator=self.generator,
-                                                              device=noisy.device)
+            noise = torch.randn(noisy.shape, generator=self.generator, device=noisy.device)
+            noisy = noisy + noise.mul_(constant(self.distance_noise, noisy.dtype, noisy.device))
         return noisy, true
 
-    def _output(self, x: Tensor, y: Tensor, h: Tensor, v: Tensor, progress: Tensor, best: Tensor,
+    def _output(self, pose: Tensor, speed: Tensor, lengths: Tensor, progress: Tensor, best: Tensor,
                 distance: Tensor, checkpoints: Tensor, steps: Tensor) -> TensorDict:
-        """The observation tensordict of poses ``[*B]`` (heading in rad, wrapped to [-pi, pi)) and the
-        counters (``[*B]``, or ``[*B, 1]`` for ``distance`` and ``steps``), with fresh readings."""
-        observation, true = self._readings(x, y, h)
-        laps = torch.div(progress, self.track.length, rounding_mode="floor").long()
+        """The observation tensordict: ``pose [*B, 4]`` (heading in deg), the cast of :meth:`_ray_angles` and
+        ``speed`` and the counters (``[*B, 1]``)."""
+        observation, true = self._readings(lengths)
+        laps = torch.div(progress, constant(self.track.length, progress.dtype, progress.device),
+                         rounding_mode="floor").long()
         return TensorDict({
-            "observation": observation, "true_radar": true,
-            "pose": torch.stack([x, y, torch.rad2deg(h), v], -1),
-            "speed": v.unsqueeze(-1), "progress": progress.unsqueeze(-1), "best_progress": best.unsqueeze(-1),
-            "distance": distance, "checkpoints": checkpoints.unsqueeze(-1), "laps": laps.unsqueeze(-1),
-            "episode_steps": steps,
+            "observation": observation, "true_radar": true, "pose": pose, "speed": speed,
+            "progress": progress, "best_progress": best, "distance": distance, "checkpoints": checkpoints,
+            "laps": laps, "episode_steps": steps,
         }, batch_size=self.batch_size, device=self.device)
 
     # -- EnvBase hooks ---------------------------------------------------------------------------
@@ -292,50 +303,68 @@ class CarEnv(EnvBase):
         # rows not masked from the tensordict passed in, so their state is never touched.
         shape, dev = self.batch_size, self._dev
 
-        def full(value, dtype=torch.float32, trailing=()):
-            return torch.full((*shape, *trailing), value, dtype=dtype, device=dev)
+        def full(value, dtype=torch.float32):
+            return torch.full((*shape, 1), value, dtype=dtype, device=dev)
 
         heading = math.radians((self.start_heading + 180.0) % 360.0 - 180.0)
-        out = self._output(full(self.start[0]), full(self.start[1]), full(heading),
-                           full(self.start_speed), full(0.0), full(0.0), full(0.0, trailing=(1,)),
-                           full(0, torch.int64), full(0, torch.int64, (1,)))
-        false = full(False, torch.bool, (1,))
+        pose = torch.tensor([self.start[0], self.start[1], 0.0, self.start_speed], dtype=torch.float32, device=dev)
+        pose[2] = torch.rad2deg(torch.tensor(heading, dtype=torch.float32))
+        pose = pose.expand(*shape, 4).clone()
+        x, y = pose[..., 0], pose[..., 1]
+        speed = pose[..., 3:].clone()
+        lengths = self.track.cast(x.unsqueeze(-1), y.unsqueeze(-1), self._ray_angles(torch.full_like(x, heading)),
+                                  self.max_length)
+        zero = full(0.0)
+        out = self._output(pose, speed, lengths, zero, zero.clone(), zero.clone(), full(0, torch.int64),
+                           full(0, torch.int64))
+        false = full(False, torch.bool)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         pose, progress, best, distance, checkpoints, steps = read_state(self, tensordict, STATE_KEYS)
         shape = self.batch_size
-        a = action_index(tensordict.get("action"), len(shape)).to(self._dev).reshape(shape)
-        if bool(((a < 0) | (a >= NUM_ACTIONS)).any()):
-            raise ValueError(f"actions must be indices in 0..{NUM_ACTIONS - 1}, got {a.unique().tolist()}")
-        x, y, heading_deg, v = pose.unbind(-1)
-        turn = torch.where(a == LEFT, self.turn, torch.where(a == RIGHT, -self.turn, 0.0))
-        dv = torch.where(a == SLOWER, -self.speed_step, torch.where(a == FASTER, self.speed_step, 0.0))
-        h = wrap_angle(torch.deg2rad(heading_deg) + turn)
-        v = (v + dv).clamp(self.min_speed, self.max_speed)
-        x = x + v * h.cos()
-        y = y - v * h.sin()
-        crashed = self._crashed(x, y, h)
+        action = tensordict.get("action")
+        if action.dtype != torch.int64 or action.shape != shape:
+            action = action_index(action, len(shape)).to(self._dev).reshape(shape)
+        try:
+            control = self._controls.index_select(0, action.reshape(-1))      # (turn, speed change)
+        except IndexError:
+            raise ValueError(f"actions must be indices in 0..{NUM_ACTIONS - 1}, "
+                             f"got {action.unique().tolist()}") from None
+        # turn, then move: heading wrapped to [-pi, pi), speed clamped, then `speed` px along the heading
+        heading_speed = pose[..., 2:] * self._heading_speed_scale + control.reshape(*shape, 2)
+
+        def k(value, like=heading_speed):  # Python numbers as tensors: the same arithmetic, fewer ops
+            return constant(value, like.dtype, like.device)
+
+        h = torch.remainder(heading_speed[..., 0] + k(math.pi), k(2.0 * math.pi)) - k(math.pi)  # wrap_angle
+        v = heading_speed[..., 1:].clamp_(self.min_speed, self.max_speed)          # [*B, 1]
+        # cos and -sin of the heading (column 0) and of the four corners' directions, as (x, y) planes
+        a = h.unsqueeze(-1) + self._footprint_angles
+        trig = torch.stack([a.cos(), a.sin().neg_()])                           # [2, *B, 5]
+        centre = pose[..., :2].movedim(-1, 0) + v.squeeze(-1) * trig[..., 0]   # [2, *B]
+        points = centre.unsqueeze(-1) + self._footprint_radius * trig          # centre and corners
+        free, arc, lengths = self.track.probe(points, self._ray_angles(h), self.max_length)
+        terminated = (free[..., 1:] == 0).any(-1, keepdim=True)                # a corner on the border
 
         # progress: the signed arc gained since the last on-road position (whose arc is the start's arc
-        # plus the progress so far, modulo a lap); nothing is gained off the road
-        length = self.track.length
-        progress = progress[..., 0]
-        arc = self.track.arc_at(x, y)
-        ds = torch.remainder(arc - (self._start_arc + progress) + length / 2.0, length) - length / 2.0
-        ds = torch.where(torch.isfinite(arc), ds, torch.zeros_like(ds))
+        # plus the progress so far, modulo a lap); nothing is gained off the road (arc NaN)
+        half = k(self.track.length / 2.0)
+        ds = torch.remainder(arc.unsqueeze(-1) - (k(self._start_arc) + progress) + half, k(self.track.length)) - half
+        ds = ds.nan_to_num_(nan=0.0)
         progress = progress + ds
-        best = torch.maximum(best[..., 0], progress)
+        best = torch.maximum(best, progress)
         spacing = self.track.checkpoint_spacing
-        passed = (torch.floor((self._start_arc + best) / spacing) - math.floor(self._start_arc / spacing)).long()
-        reward = ds + self.checkpoint_bonus * (passed - checkpoints[..., 0]).float()
+        passed = (torch.floor((k(self._start_arc) + best) / k(spacing))
+                  - k(float(math.floor(self._start_arc / spacing)))).long()
+        reward = ds + k(self.checkpoint_bonus) * (passed - checkpoints).float()
 
-        steps = steps + 1
-        out = self._output(x, y, h, v, progress, best, distance + v.unsqueeze(-1), passed, steps)
-        terminated = crashed.unsqueeze(-1)
-        truncated = (steps >= self.max_steps) & ~terminated
-        out.update({"reward": reward.unsqueeze(-1), "terminated": terminated, "truncated": truncated,
+        steps = steps + k(1, steps)
+        pose = torch.cat([centre.movedim(0, -1), (h * k(180.0 / math.pi)).unsqueeze(-1), v], -1)  # rad2deg
+        out = self._output(pose, v, lengths, progress, best, distance + v, passed, steps)
+        truncated = (steps >= k(self.max_steps, steps)) & ~terminated
+        out.update({"reward": reward, "terminated": terminated, "truncated": truncated,
                     "done": terminated | truncated})
         return out
 
@@ -371,15 +400,16 @@ class _CarControl(nn.Module):
     def _setup_control(self, env: CarEnv) -> None:
         self.turn, self.speed_step = env.turn, env.speed_step
         self.min_speed, self.max_speed = env.min_speed, env.max_speed
+        self.register_buffer("_controls", env._controls.cpu().clone(), persistent=False)  # (turn, speed change)
 
     def car_control(self, tensordict) -> Tensor:
-        a = action_index(tensordict.get("action"), tensordict.batch_dims)
-        speed = tensordict.get("speed")[..., 0]
-        a = a.reshape(speed.shape)
-        turn = torch.where(a == LEFT, self.turn, torch.where(a == RIGHT, -self.turn, 0.0))
-        dv = torch.where(a == SLOWER, -self.speed_step, torch.where(a == FASTER, self.speed_step, 0.0))
-        v = (speed + dv).clamp(self.min_speed, self.max_speed)
-        return torch.stack([turn.to(speed.dtype), v], -1)
+        action = tensordict.get("action")
+        speed = tensordict.get("speed")                                          # [*B, 1]
+        if action.dtype != torch.int64 or action.shape != speed.shape[:-1]:
+            action = action_index(action, tensordict.batch_dims).reshape(speed.shape[:-1])
+        control = self._controls.index_select(0, action.reshape(-1)).reshape(*speed.shape[:-1], 2)
+        v = (speed + control[..., 1:]).clamp_(self.min_speed, self.max_speed)
+        return torch.cat([control[..., :1], v], -1)
 
 
 class ReadingPrior(nn.Module):
@@ -423,9 +453,17 @@ class LocalWallDynamics(nn.Module):
         self.register_buffer("angles", angles.clone())
         self.max_length = float(max_length)
         n = angles.numel()
+        if n != 5:
+            raise ValueError(f"the local-wall prediction pairs the 5 radars (-90, -45, 0, 45, 90 deg), got {n} angles")
         self.register_buffer("process_sigma", torch.as_tensor(process_sigma, dtype=torch.float32).expand(n).clone())
         self.register_buffer("turn_sigma", torch.as_tensor(turn_sigma, dtype=torch.float32).expand(n).clone())
         self.state_dim = 1
+        # which rays' hit points span each ray's wall: the right pair (0, 1), the left pair (3, 4); the front
+        # ray (2) always takes the wall facing it
+        self.register_buffer("_wall_from", torch.tensor([0, 0, 0, 3, 3]), persistent=False)
+        self.register_buffer("_wall_to", torch.tensor([1, 1, 1, 4, 4]), persistent=False)
+        self.register_buffer("_pair", torch.tensor([1, 0, 2, 4, 3]), persistent=False)
+        self.register_buffer("_front", torch.tensor([False, False, True, False, False]), persistent=False)
 
     def mean(self, states: Tensor, control: Tensor) -> Tensor:
         particles = states.dim() > control.dim()                 # [*B, 5, N, 1], else the KF's [*B, 5, 1]
@@ -438,44 +476,44 @@ class LocalWallDynamics(nn.Module):
 
     def covariance(self, control: Tensor) -> Tensor:
         """Process noise variance ``[*B, 5, 1, 1]`` of the step ``control``."""
-        turning = (control[..., 0:1] != 0).to(self.process_sigma.dtype)          # [*B, 5, 1]
-        var = self.process_sigma.square()[:, None] + turning * self.turn_sigma.square()[:, None]
+        turning = control[..., 0:1] != constant(0.0, control.dtype, control.device)      # [*B, 5, 1]
+        process = (self.process_sigma * self.process_sigma)[:, None]
+        var = torch.where(turning, process + (self.turn_sigma * self.turn_sigma)[:, None], process)
         return var.unsqueeze(-1)
 
     def _intersect(self, d: Tensor, control: Tensor, slope: bool = False) -> tuple[Tensor, Tensor | None]:
         """Predicted readings ``[*B, 5, N]`` of readings ``d [*B, 5, N]``, and (``slope=True``) their slopes
         in ``d``."""
+        def k(value):  # Python numbers as tensors: the same arithmetic, fewer ops
+            return constant(value, d.dtype, d.device)
+
         alpha = self.angles.to(d.dtype)                          # [5]
-        m = d.mean(-1)                                           # [*B, 5]: the local map
-        hx, hy = m * alpha.cos(), m * alpha.sin()                # hit points of the means, car frame
-        # wall direction per ray: right pair (0, 1), left pair (3, 4); the front ray: a facing wall
-        tx = torch.stack([hx[..., 1] - hx[..., 0], hx[..., 1] - hx[..., 0], -alpha[2].sin().expand_as(hx[..., 2]),
-                          hx[..., 4] - hx[..., 3], hx[..., 4] - hx[..., 3]], -1)
-        ty = torch.stack([hy[..., 1] - hy[..., 0], hy[..., 1] - hy[..., 0], alpha[2].cos().expand_as(hy[..., 2]),
-                          hy[..., 4] - hy[..., 3], hy[..., 4] - hy[..., 3]], -1)
-        far = (m >= self.max_length - 1.0)
-        pair_far = torch.stack([far[..., 0] | far[..., 1]] * 2 + [far[..., 2]] + [far[..., 3] | far[..., 4]] * 2, -1)
-        degenerate = (tx.square() + ty.square() < 1.0) | pair_far
-        # fall back to a wall facing the ray
-        tx = torch.where(degenerate, -alpha.sin(), tx)
-        ty = torch.where(degenerate, alpha.cos(), ty)
+        cos_a, sin_a = alpha.cos(), alpha.sin()
+        m = d.sum(-1) / k(float(d.shape[-1]))                    # [*B, 5]: the local map (d.mean(-1))
+        hit = m.unsqueeze(-2) * torch.stack([cos_a, sin_a])      # [*B, 2, 5]: hit points of the means, car frame
+        # wall direction per ray, (x, y) planes: from one hit point of its pair to the other
+        t = hit.index_select(-1, self._wall_to) - hit.index_select(-1, self._wall_from)
+        far = m >= k(self.max_length - 1.0)
+        degenerate = ((t * t).sum(-2) < k(1.0)) | far | far.index_select(-1, self._pair) | self._front
+        # a degenerate pair (and the front ray) takes a wall facing the ray
+        t = torch.where(degenerate.unsqueeze(-2), torch.stack([sin_a.neg(), cos_a]), t).unsqueeze(-1)
+        tx, ty = t.unbind(-3)                                    # [*B, 5, 1] each
         turn, v = control[..., 0:1], control[..., 1:2]           # [*B, 5, 1]
         ox, oy = v * turn.cos(), v * turn.sin()                  # new origin (turn, then move)
-        rx, ry = (alpha.unsqueeze(-1) + turn).cos(), (alpha.unsqueeze(-1) + turn).sin()
-        px, py = d * alpha.cos().unsqueeze(-1), d * alpha.sin().unsqueeze(-1)
-        tx, ty = tx.unsqueeze(-1), ty.unsqueeze(-1)
+        ray = alpha.unsqueeze(-1) + turn
+        rx, ry = ray.cos(), ray.sin()
+        px, py = d * cos_a.unsqueeze(-1), d * sin_a.unsqueeze(-1)
         den = rx * ty - ry * tx
         num = (px - ox) * ty - (py - oy) * tx
-        ok = den.abs() > 1e-3 * (tx.square() + ty.square()).sqrt()
-        safe_den = torch.where(ok, den, torch.ones_like(den))
-        s = torch.where(ok, num / safe_den, torch.full_like(d, self.max_length))
+        ok = den.abs() > k(1e-3) * (t * t).sum(-3).sqrt()
+        safe_den = torch.where(ok, den, k(1.0))
+        s = torch.where(ok, num / safe_den, k(self.max_length))
         ds = None
         if slope:  # beyond the wall's reach (behind the car, or past max_length) the reading is max_length: flat
-            inside = ok & (s >= 0) & (s <= self.max_length)
-            ds = torch.where(inside, (alpha.cos().unsqueeze(-1) * ty - alpha.sin().unsqueeze(-1) * tx) / safe_den,
-                             torch.zeros_like(d))
-        s = torch.where(s < 0, torch.full_like(s, self.max_length), s)
-        return s.clamp(0.0, self.max_length), ds
+            inside = ok & (s >= k(0.0)) & (s <= k(self.max_length))
+            ds = torch.where(inside, (cos_a.unsqueeze(-1) * ty - sin_a.unsqueeze(-1) * tx) / safe_den, k(0.0))
+        s = torch.where(s < k(0.0), k(self.max_length), s)
+        return s.clamp_(0.0, self.max_length), ds
 
     def sample(self, particles: Tensor, control: Tensor, generator=None) -> Tensor:
         mean = self.mean(particles, control)

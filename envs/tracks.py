@@ -162,6 +162,14 @@ def _nearest_arc(samples: np.ndarray, arc: np.ndarray, radius: float, height: in
     return d2min.reshape(height, width), arc_field.reshape(height, width)
 
 
+@functools.lru_cache(maxsize=256)
+def constant(value, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``value`` as a 0-dim tensor of ``dtype``: an op with it computes what the op with the Python number
+    computes (torch converts the number to the tensor's dtype), without converting it again on every call.
+    Shared: never write into it."""
+    return torch.tensor(value, dtype=dtype, device=device)
+
+
 @functools.lru_cache(maxsize=32)
 def _window(width: int, dtype: torch.dtype, device: torch.device) -> Tensor:
     return torch.arange(width, dtype=dtype, device=device)
@@ -359,7 +367,7 @@ class Track:
         x, y = cells.unbind(0)
         if cells.dtype == torch.float32 and table.numel() >= 2**24:
             x, y = x.long(), y.long()
-        flat = torch.add(x, y, alpha=row).add_(origin)
+        flat = torch.add(x, y, alpha=row).add_(constant(origin, x.dtype, x.device))
         return table.index_select(0, flat.reshape(-1).int() if flat.is_floating_point() else flat.reshape(-1)
                                   ).reshape(flat.shape)
 
@@ -427,23 +435,27 @@ class Track:
         n, row, origin = o.shape[1], self._ray_row, self._ray_origin
         length = (torch.zeros(n, dtype=o.dtype, device=o.device) if start is None
                   else start.to(o.dtype).clamp_max_(max_length))
+        rays = torch.cat([o, d])                                 # [4, R]: origins and directions, dropped together
         out = torch.empty_like(length)
         ids = None  # the rays still marching, once some have been dropped
+        inf = constant(math.inf, o.dtype, o.device)
         jumps = 0
         while True:
+            o, d = rays[:2], rays[2:]
             if jumps < self.sphere_jumps:  # one length per jump
                 free = self._lookup(steps, torch.mul(d, length).add_(o).floor_(), row, origin)
                 length = (length + free).clamp_max_(max_length)  # a ray never looks past max_length
                 going = (free != 0) & (length < max_length)
             else:  # a window of lengths per jump; it advances past the furthest length it proved free
                 # wider windows as fewer rays remain: the few grazing rays then finish in a jump or two
-                width = min(max(self.window, 1 << (self.window_budget // length.numel()).bit_length() - 1),
+                width = min(max(self.window, 1 << max(1, self.window_budget // length.numel()).bit_length() - 1),
                             math.ceil(max_length) + 1)
-                cand = (length.unsqueeze(-1) + _window(width, o.dtype, o.device)).clamp_max_(max_length)
-                free = self._lookup(steps, torch.mul(d.unsqueeze(-1), cand).add_(o.unsqueeze(-1)).floor_(), row,
+                # [width, rays]: the reductions run across rays, along contiguous memory
+                cand = (_window(width, o.dtype, o.device).unsqueeze(-1) + length).clamp_max_(max_length)
+                free = self._lookup(steps, torch.mul(d.unsqueeze(-2), cand).add_(o.unsqueeze(-2)).floor_(), row,
                                     origin)
-                hit = torch.where(free == 0, cand, math.inf).amin(-1)
-                length = torch.minimum((cand + free).amax(-1), hit).clamp_max_(max_length)
+                hit = torch.where(free == 0, cand, inf).amin(0)
+                length = torch.minimum((cand + free).amax(0), hit).clamp_max_(max_length)
                 going = (length < hit) & (length < max_length)
             jumps += 1
             count = int(going.sum())
@@ -452,12 +464,12 @@ class Track:
             if ids is None:
                 out.copy_(length)
             else:
-                out[ids] = length
+                out.index_copy_(0, ids, length)
             if count == 0:
                 return out
             keep = going.nonzero().squeeze(-1)
-            ids = keep if ids is None else ids[keep]
-            o, d, length = o[:, keep], d[:, keep], length[keep]
+            ids = keep if ids is None else ids.index_select(0, keep)
+            rays, length = rays.index_select(1, keep), length.index_select(0, keep)
 
     # -- constructors ------------------------------------------------------------------------------
     @classmethod

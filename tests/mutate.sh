@@ -20,7 +20,9 @@ for g in "${@:-*}"; do patterns+=("$module.$g"); done
 path="${module//.//}.py"
 [ -f "$path" ] || { echo "no such module: $path" >&2; echo "$usage" >&2; exit 2; }
 
-# The test files that exercise each module (the rest of the suite is not collected).
+# The test files that exercise each module (the rest of the suite is not collected), and for some modules a -k
+# selection of their tests (the trainers' end-to-end runs reach the update too, but take many seconds per mutant).
+select=
 case "$module" in
     torchpf.resampling) tests="test_resampling.py test_filter.py test_mutation_kills_torchpf.py" ;;
     torchpf.filter)     tests="test_filter.py test_resampling.py test_fit.py test_mutation_kills_torchpf.py" ;;
@@ -32,8 +34,9 @@ case "$module" in
     envs.car)           tests="test_car.py test_tracks.py" ;;
     envs.tracks)        tests="test_tracks.py test_car.py" ;;
     trainers.stats)     tests="test_stats.py test_stats_report.py test_mutation_kills_trainers.py" ;;
-    trainers.report)    tests="test_stats_report.py test_reproduce.py test_mutation_kills_trainers.py" ;;
-    trainers.qtable)    tests="test_qtable.py test_stats_report.py test_mutation_kills_trainers.py" ;;
+    trainers.report)    tests="test_stats_report.py test_mutation_kills_trainers.py" ;;
+    trainers.qtable)    tests="test_qtable.py test_stats_report.py test_mutation_kills_trainers.py"
+                        select="update or epsilon or node_index or state_index or phase_metrics" ;;
     trainers.neat|trainers.neat_batch|trainers.neat_state|trainers.feed_forward) tests="test_neat.py" ;;
     trainers.dqn)       tests="test_dqn.py" ;;
     trainers.rundir|trainers.cli) tests="test_rundir.py test_qtable.py" ;;
@@ -46,11 +49,12 @@ ignore=()
 for f in tests/test_*.py; do
     case " $tests " in *" $(basename "$f") "*) ;; *) ignore+=("--ignore=$f") ;; esac
 done
-export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PYTEST_ADDOPTS="${ignore[*]}"
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PYTEST_ADDOPTS="${ignore[*]}${select:+ -k '$select'}"
 
 # Only this file is mutated (mutmut's only_mutate, set for this run: mutating the whole tree takes many minutes).
 # Its mutated copy is rebuilt every run; the results of unchanged functions stay in mutants/$path.meta.
-rm -f "mutants/$path"
+# Which tests call which function is collected afresh (a previous run may have mutated another module).
+rm -f "mutants/$path" mutants/mutmut-stats.json
 python - "$path" "${patterns[@]}" <<'PY'
 import sys
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.utils import check_env_specs, step_mdp
 
 import envs.car
 from envs.car import (
@@ -315,3 +315,166 @@ def test_plot_track(tmp_path):
     path = plot_track(env.track, td["next", "pose"], tmp_path / "track.png")
     assert path.is_file() and path.stat().st_size > 1000
     assert math.isfinite(env.track.length)
+
+
+# ----------------------------------------------------------------------------------------------
+# Pinned trajectories: fixed seeds, values recorded from the env before its step was rewritten for speed
+# ----------------------------------------------------------------------------------------------
+# (sum, weighted sum) in float64 of each key over a whole trajectory (weights 1 + (i + 1) % 97 over the
+# flattened [T, *B, ...] values): a changed reading (1 px), reward, counter, filter output, or a pose
+# coordinate moved by more than ~1e-3 px fails them; the tolerance (1e-10 relative) only absorbs the
+# summation order of float64 sums. Recorded with torch 2.13 on an x86-64 CPU.
+PINNED = {
+    "noisy_random_b30": {
+        "pose": (4292506.634708969, 209853096.7422009), "observation": (241536.42589219473, 11920839.303108444),
+        "true_radar": (258300.0, 12465003.0), "reward": (58744.65380859375, 2625412.940185547),
+        "progress": (941398.7033691406, 45905879.44921875), "best_progress": (1003971.7072753906, 48976835.88378906),
+        "checkpoints": (3169.0, 154570.0), "laps": (-30.0, -1484.0), "distance": (1162290.0, 56486390.0),
+        "terminated": (1497.0, 72836.0), "truncated": (0.0, 0.0)},
+    "centering_b8": {
+        "pose": (871876.0328885602, 42356594.60543106), "observation": (287907.7825126648, 13996933.40425682),
+        "true_radar": (283735.0, 13768226.0), "reward": (13382.24755859375, 671350.8173828125),
+        "progress": (306090.2502441406, 15755997.186523438), "best_progress": (306090.2502441406, 15755997.186523438),
+        "checkpoints": (970.0, 48035.0), "laps": (0.0, 0.0), "distance": (307020.0, 15801450.0),
+        "terminated": (0.0, 0.0), "truncated": (0.0, 0.0)},
+    "clean_2x3_resets": {
+        "pose": (534530.8113555908, 25769286.242469788), "observation": (179364.0, 8638768.0),
+        "true_radar": (179364.0, 8638768.0), "reward": (8878.86328125, 423177.67626953125),
+        "progress": (86336.841796875, 4084942.7932128906), "best_progress": (86336.841796875, 4084942.7932128906),
+        "checkpoints": (192.0, 9045.0), "laps": (0.0, 0.0), "distance": (81192.0, 3834766.0),
+        "terminated": (0.0, 0.0), "truncated": (12.0, 507.0)},
+    "png_angle_b6": {
+        "pose": (331717.8973674774, 16007478.725175858), "observation": (45055.0, 2104146.0),
+        "true_radar": (44925.0, 2099904.0), "reward": (3501.7330322265625, 194736.3491821289),
+        "progress": (103522.673828125, 5326494.671142578), "best_progress": (110549.48596191406, 5682468.0783081055),
+        "checkpoints": (303.0, 15662.0), "laps": (0.0, 0.0), "distance": (144280.0, 7363302.0),
+        "terminated": (227.0, 11429.0), "truncated": (0.0, 0.0)},
+    "box_b4": {
+        "pose": (47704.00552558899, 2404502.7131299973), "observation": (7615.5138557273895, 317476.63044889085),
+        "true_radar": (7944.0, 326603.0), "reward": (-240.0, -2868.0), "progress": (-9764.0, -439964.0),
+        "best_progress": (5296.0, 230560.0), "checkpoints": (29.0, 1216.0), "laps": (-91.0, -3836.0),
+        "distance": (33378.0, 1551872.0), "terminated": (98.0, 4774.0), "truncated": (0.0, 0.0)},
+    "radar_pf_b8": {
+        "pose": (735599.2202512311, 35653413.06377729), "observation": (233678.5918219667, 11320860.955507202),
+        "true_radar": (194172.0, 9297820.0), "reward": (12390.386474609375, 637383.3276367188),
+        "progress": (187903.005859375, 9485766.33178711), "best_progress": (187903.005859375, 9485766.33178711),
+        "checkpoints": (529.0, 25820.0), "laps": (0.0, 0.0), "distance": (214050.0, 10717450.0),
+        "terminated": (85.0, 4504.0), "truncated": (0.0, 0.0),
+        "measurement": (202903.36519870162, 9747999.669696111), "pf/ess": (37974.702025175095, 1845111.105803728),
+        "pf/log_evidence": (-321817.3092327118, -15677904.15150261)},
+    "pose_pf_b4": {
+        "pose": (211557.36819458008, 10234635.347179413), "observation": (71454.0, 3415637.0),
+        "true_radar": (71666.0, 3411940.0), "reward": (3379.546875, 164461.1533203125),
+        "progress": (40700.853515625, 1891327.8618164062), "best_progress": (40700.853515625, 1891327.8618164062),
+        "checkpoints": (104.0, 4700.0), "laps": (0.0, 0.0), "distance": (38754.0, 1800052.0),
+        "terminated": (0.0, 0.0), "truncated": (0.0, 0.0),
+        "measurement": (70916.11778450012, 3418809.6409397125), "pf/ess": (7270.564816474915, 306230.4884529114),
+        "pf/log_evidence": (-50690.88451004028, -2338828.914691925)},
+}
+
+
+def _small_drawn_map(tmp_path) -> Track:
+    import tests.drawn_maps as dm
+
+    img, _ = dm.draw(dm.SMALL_SIZE, dm.SMALL, start=dm.SMALL_START, start_half=50, noise=3.0)
+    return Track.from_png(dm.save(img, tmp_path / "small.png"), start=dm.SMALL_START[:2], start_heading=0.0,
+                          cache_dir=False)
+
+
+def pinned_trajectory(name: str, tmp_path) -> TensorDict:
+    """The ``next`` tensordicts ``[T, *B]`` of one pinned configuration: random actions (cars that crash keep
+    driving, off the road and off the map, as in a NEAT evaluation), the centring driver on the noisy or
+    the filtered readings, a rollout with partial resets, a hand-drawn map, the filters."""
+    policy, steps = "random", 60
+    if name == "noisy_random_b30":
+        env = CarEnv(batch_size=[30], angle_noise=20.0, distance_noise=50.0, seed=0)
+    elif name == "centering_b8":
+        env, policy = CarEnv(batch_size=[8], angle_noise=10.0, distance_noise=25.0, seed=1), "observation"
+    elif name == "clean_2x3_resets":
+        env = CarEnv(batch_size=[2, 3], max_steps=25, seed=2)
+        return env.rollout(50, policy=CenteringPolicy(), break_when_any_done=False)["next"]
+    elif name == "png_angle_b6":
+        env, steps = CarEnv(batch_size=[6], track=_small_drawn_map(tmp_path), angle_noise=5.0, seed=3), 50
+    elif name == "box_b4":
+        env, steps = CarEnv(batch_size=[4], track=box_track(start=(55.0, 60.0)), distance_noise=10.0, seed=4), 30
+    elif name == "radar_pf_b8":
+        env = TransformedEnv(CarEnv(batch_size=[8], angle_noise=20.0, distance_noise=50.0, seed=5),
+                             ParticleFilterTransform(seed=0))
+        policy, steps = "observation", 50
+    else:
+        base = CarEnv(batch_size=[4], angle_noise=10.0, distance_noise=25.0, seed=6)
+        model = base.state_space_model("pose")
+        env = TransformedEnv(base, ParticleFilterTransform(model=model, num_particles=model.num_particles, seed=0))
+        policy, steps = "observation", 30
+    g = torch.Generator().manual_seed(123)
+    td, out = env.reset(), []
+    for _ in range(steps):
+        td["action"] = (torch.randint(0, 4, env.batch_size, generator=g) if policy == "random"
+                        else centering_policy(td, policy))
+        td = env.step(td)
+        out.append(td["next"].clone())
+        td = step_mdp(td)
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("name", sorted(PINNED))
+def test_pinned_trajectories(name, tmp_path):
+    traj = pinned_trajectory(name, tmp_path)
+    for key, (total, weighted) in PINNED[name].items():
+        value = traj[tuple(key.split("/"))].double().reshape(-1)
+        w = torch.arange(1, value.numel() + 1, dtype=torch.float64).remainder(97) + 1
+        got = (float(value.sum()), float((value * w).sum()))
+        assert got == pytest.approx((total, weighted), rel=1e-10, abs=1e-9), (name, key)
+
+
+# ----------------------------------------------------------------------------------------------
+# The ray cast's two ways (every length at once; sphere tracing with windows) against the pixel march
+# ----------------------------------------------------------------------------------------------
+def _rays(track: Track, n: int, dtype, seed: int):
+    """``n`` rays: from road pixels, from anywhere around and off the map, from pixel corners, along the axes
+    and diagonals (where float round-off meets pixel edges)."""
+    g = torch.Generator().manual_seed(seed)
+    road = (~track.border).nonzero()
+    pick = road[torch.randint(len(road), (n,), generator=g)]
+    x = pick[:, 1].to(dtype) + torch.rand(n, generator=g, dtype=dtype)
+    y = pick[:, 0].to(dtype) + torch.rand(n, generator=g, dtype=dtype)
+    a = (torch.rand(n, generator=g, dtype=dtype) * 2 - 1) * math.pi
+    q = n // 4
+    x[:q] = torch.rand(q, generator=g, dtype=dtype) * (track.width + 600) - 300
+    y[:q] = torch.rand(q, generator=g, dtype=dtype) * (track.height + 600) - 300
+    x[q:2 * q], y[q:2 * q] = x[q:2 * q].floor(), y[q:2 * q].floor()
+    a[2 * q:3 * q] = (a[2 * q:3 * q] / (math.pi / 4)).round() * (math.pi / 4)
+    return x, y, a
+
+
+@pytest.mark.parametrize("max_length", [300.0, 41.5, 420.0])
+def test_both_ways_of_casting_equal_the_pixel_march(max_length, monkeypatch):
+    from tests.test_tracks import reference_march
+
+    track = Track.builtin("paper")
+    x, y, a = _rays(track, 160, torch.float64, seed=int(max_length))
+    want = torch.tensor([reference_march(track, *v, max_length=max_length) for v in zip(x.tolist(), y.tolist(),
+                                                                                        a.tolist())],
+                        dtype=torch.float64).clamp_max(max_length)
+    x32, y32, a32 = _rays(track, 3000, torch.float32, seed=1)
+    got32 = {}
+    for way, limit, window in (("dense", 10**9, 16), ("sphere", 0, 16), ("sphere, 1 px windows", 0, 1)):
+        monkeypatch.setattr(Track, "dense_limit", limit)
+        monkeypatch.setattr(Track, "window", window)
+        assert torch.equal(track.cast(x, y, a, max_length), want), way
+        got32[way] = track.cast(x32, y32, a32, max_length)
+        assert got32[way].dtype == torch.float32 and got32[way].max() <= max_length
+    assert torch.equal(got32["dense"], got32["sphere"]) and torch.equal(got32["dense"], got32["sphere, 1 px windows"])
+
+
+def test_probe_is_the_border_test_progress_lookup_and_cast_at_once():
+    track = Track.builtin("paper")
+    x, y, a = _rays(track, 400, torch.float32, seed=2)
+    g = torch.Generator().manual_seed(3)
+    offsets = 30 * torch.randn(2, 400, 4, generator=g)
+    points = torch.stack([x, y])[..., None] + torch.cat([torch.zeros(2, 400, 1), offsets], -1)   # [2, 400, 5]
+    angles = a[:, None] + torch.tensor([-1.5, 0.0, 0.7])
+    free, arc, lengths = track.probe(points, angles)
+    assert torch.equal(free == 0, track.is_border(points[0], points[1]))
+    torch.testing.assert_close(arc, track.arc_at(x, y), rtol=0, atol=0, equal_nan=True)
+    assert torch.equal(lengths, track.cast(x[:, None], y[:, None], angles))

@@ -152,18 +152,26 @@ def _labelled_state(log_weights):
 
 def test_soft_resampling_weights_are_w_over_q_of_the_ancestors(random_walk):
     n, alpha = 50, 0.3
-    lw = resampling.normalise(3 * torch.randn(4000, n, generator=_gen(40)))
-    pf = ParticleFilter(random_walk(), n, gradient="soft", soft_alpha=alpha, ess_threshold=1.0)
-    new = pf.maybe_resample(_labelled_state(lw), generator=_gen(41))
+    lw = 3 * torch.randn(4000, n, generator=_gen(40))
+    lw[::10] *= 0.02  # every tenth row is nearly uniform: ESS above N / 2, kept as it is
+    lw = resampling.normalise(lw)
+    pf = ParticleFilter(random_walk(), n, gradient="soft", soft_alpha=alpha)
+    state = _labelled_state(lw)
+    kept = pf.ess(state) >= n / 2
+    assert kept[::10].all() and not kept.reshape(400, 10)[:, 1:].any()
+    new = pf.maybe_resample(state, generator=_gen(41))
+    assert torch.equal(new.log_weights[kept], state.log_weights[kept])
+    assert torch.equal(new.particles[kept], state.particles[kept])
+    lw, new = lw[~kept], FilterState(*(t[~kept] for t in new))
     a = new.particles[..., 0].long()
     w = lw.exp()
     q = alpha * w + (1 - alpha) / n
     expected = w.gather(-1, a) / q.gather(-1, a)
     torch.testing.assert_close(new.log_weights.exp(), expected / expected.sum(-1, keepdim=True), rtol=1e-4, atol=1e-7)
     # and the ancestors are drawn from q (not from w): mean offspring counts N q within 4 standard errors
-    counts = torch.zeros(4000, n).scatter_add_(-1, a, torch.ones_like(a, dtype=torch.float32))
+    counts = torch.zeros(a.shape).scatter_add_(-1, a, torch.ones_like(a, dtype=torch.float32))
     mean_q = q.mean(0) * n
-    se = (counts.var(0) / 4000).sqrt()
+    se = (counts.var(0) / a.shape[0]).sqrt()
     assert ((counts.mean(0) - mean_q).abs() < 4 * se + 1e-3).all()
     assert ((counts.mean(0) - w.mean(0) * n).abs() > 4 * se).any()
 

@@ -137,8 +137,8 @@ def test_paired_difference_without_spread():
 
 
 def test_paired_difference_needs_equal_arms():
-    message = "a paired difference needs as many values in each arm, got 2 and 3"
-    with pytest.raises(ValueError, match=re.escape(message)):
+    msg = "a paired difference needs as many values in each arm, got 2 and 3"
+    with pytest.raises(ValueError, match=re.escape(msg)):
         stats.difference([1.0, 2.0], [1.0, 2.0, 3.0], paired=True)
 
 
@@ -415,7 +415,8 @@ def test_epsilon_schedule_by_hand():
 
 
 def test_state_index_by_hand():
-    """Domain [-5, 5] with 11 points per axis: a cell per unit, the estimate rounded to the nearest and clamped."""
+    """Domain [-5, 5] with 21 points per axis: a cell per half unit, the estimate rounded to the nearest and
+    clamped into the grid."""
     from types import SimpleNamespace
 
     import torch
@@ -424,10 +425,22 @@ def test_state_index_by_hand():
 
     grid = SimpleNamespace(lo=-5.0, hi=5.0, num_nodes=3)
     obs = torch.tensor([[-5.0, -5.0], [5.0, 5.0], [-1.6, 2.4], [-9.0, 7.0], [0.3, -4.7], [4.6, -5.2]])
-    cells = [(0, 0), (10, 10), (3, 7), (0, 10), (5, 0), (10, 0)]
-    flat = [cx * 11 + cy for cx, cy in cells]
+    cells = [(0, 0), (20, 20), (7, 15), (0, 20), (11, 1), (19, 0)]
+    flat = [cx * 21 + cy for cx, cy in cells]
     target = torch.tensor([0, 2, 1, 2, 0, 1])
-    cfg = {"grid_points": 11, "node_index": False}
+    cfg = {"grid_points": 21, "node_index": False}
     assert qtable.state_index(obs, target, grid, cfg).tolist() == flat
     got = qtable.state_index(obs, target.to(torch.int32), grid, {**cfg, "node_index": True})
     assert got.dtype == torch.int64 and got.tolist() == [f * 3 + int(t) for f, t in zip(flat, target)]
+
+
+def test_phase_metrics_of_a_run_too_short_for_phases():
+    import torch
+
+    from trainers import qtable
+
+    cfg = {**qtable.training_defaults(), "window": 3, "cv_zero_tol": 2.0}
+    ph = qtable.phase_metrics(cfg, torch.tensor([1.0, 2.0], dtype=torch.float64), torch.tensor([True, False]))
+    for name, span in (("early", [0, 0]), ("late", [2, 2])):
+        assert ph[name]["episodes"] == span and ph[name]["train_success_rate"] is None
+        assert ph[name]["raw"]["n"] == 0 and ph[name]["sliding_mean"]["n"] == 0

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from envs.grid import GridNavEnv
-from trainers import qtable
+from trainers import qtable, rundir
 from trainers.rundir import load_tensors
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -346,3 +346,102 @@ def test_cli_error_has_exit_code_2_and_no_traceback():
                           text=True, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"})
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr and "cuda:7" in lines[0]
+
+
+# ---- several seeds -------------------------------------------------------------------------------
+ONE_SEED = TINY[: TINY.index("--seed")]  # TINY without its --seed
+
+
+def test_seeds_each_write_the_run_their_seed_writes_alone(runs, tmp_path):
+    threads = torch.get_num_threads()
+    many = qtable.main([*ONE_SEED, "--seeds", "4", "3", "--out", str(tmp_path)])  # TINY is the run of seed 3
+    assert sorted(many) == [3, 4] and torch.get_num_threads() == threads
+    alone, seed3 = runs["root"] / "full", tmp_path / "seed-3"
+    for name in ("config.json", "eval.json"):
+        assert json.loads((seed3 / name).read_text()) == json.loads((alone / name).read_text()), name
+    same_result(runs["full"], many[3], alone, seed3)
+    assert json.loads((tmp_path / "seed-4" / "config.json").read_text())["seed"] == 4
+    assert not torch.equal(load_tensors(seed3 / "q_table.pt"), load_tensors(tmp_path / "seed-4" / "q_table.pt"))
+
+
+def test_seeds_keep_finished_runs_and_refuse_another_config_unless_overwrite(tmp_path, capsys):
+    argv = [*ONE_SEED, "--episodes", "60", "--checkpoint-every", "30", "--seeds", "1", "2", "--out", str(tmp_path)]
+    first = qtable.main(argv)
+    with count_steps() as calls:
+        again = qtable.main(argv)
+    assert calls.n == 0 and again == first  # finished runs are reused, not run again
+    line = one_line_exit(capsys, [*argv, "--alpha", "0.5"])
+    assert "seed-1" in line and "alpha" in line and "--overwrite" in line
+    qtable.main([*argv, "--alpha", "0.5", "--overwrite"])
+    assert all(json.loads((tmp_path / f"seed-{k}" / "config.json").read_text())["alpha"] == 0.5 for k in (1, 2))
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--seeds", "3", "3"], "appears twice"),
+    (["--seeds", "3", "--seed", "4"], "not allowed with"),
+    (["--workers", "2"], "--workers needs --seeds"),
+    (["--seeds", "1", "--resume", "somewhere"], "--resume"),
+])
+def test_bad_seeds_exit_2_with_one_line(capsys, tmp_path, argv, words):
+    assert words in one_line_exit(capsys, [*argv, "--episodes", "10", "--out", str(tmp_path / "run")])
+    assert not (tmp_path / "run").exists()
+
+
+# ---- the default thread rule -----------------------------------------------------------------------
+def test_default_threads_split_the_cores_among_runs_and_return_when_they_end(tmp_path):
+    before = torch.get_num_threads()
+    a = rundir.CoreShare(directory=tmp_path, cores=4, recheck_s=3600.0)
+    try:
+        assert a.threads == 4 and torch.get_num_threads() == 4  # alone: all of torch's default
+        b = rundir.CoreShare(directory=tmp_path, cores=4)
+        assert b.threads == 2 and a.poll() == 4  # a re-counts only every recheck_s ...
+        assert a.poll(force=True) == 2  # ... and then takes its half
+        c = rundir.CoreShare(threads=3, directory=tmp_path, cores=4)  # an explicit count is kept, and counts
+        assert c.threads == 3 and a.poll(force=True) == 1 and c.poll(force=True) == 3
+        c.close()
+        b.close()
+        assert a.poll(force=True) == 4
+    finally:
+        a.close()
+    assert torch.get_num_threads() == before
+
+
+def test_a_run_that_dies_gives_its_cores_back(tmp_path):
+    # another run's lock, held by a process that is then killed: the system drops it, the share comes back
+    code = (f"import fcntl, time; f = open({str(tmp_path / 'run-0.lock')!r}, 'a'); fcntl.flock(f, fcntl.LOCK_EX); "
+            "print('held', flush=True); time.sleep(120)")
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    share = None
+    try:
+        assert child.stdout.readline().strip() == "held"
+        share = rundir.CoreShare(directory=tmp_path, cores=2)
+        assert share.threads == 1
+        child.kill()
+        child.wait()
+        assert share.poll(force=True) == 2
+    finally:
+        child.kill()
+        child.wait()
+        if share is not None:
+            share.close()
+
+
+def test_a_training_run_re_counts_the_runs_as_it_goes(tmp_path, monkeypatch):
+    import fcntl
+
+    real_share, real_update, seen = rundir.CoreShare, qtable.q_update, []
+    monkeypatch.setattr(qtable, "CoreShare", lambda threads: real_share(threads, directory=tmp_path, recheck_s=0.0,
+                                                                         cores=4))
+    with open(tmp_path / "run-99.lock", "a") as other:  # another run, started while this one trains
+
+        def spy(*args):
+            seen.append(torch.get_num_threads())
+            if len(seen) == 3:
+                fcntl.flock(other, fcntl.LOCK_EX)
+            return real_update(*args)
+
+        monkeypatch.setattr(qtable, "q_update", spy)
+        before = torch.get_num_threads()
+        qtable.main(["--filter", "none", "--episodes", "20", "--num-envs", "8", "--eval-episodes", "10", "--quiet",
+                     "--no-figures", "--out", str(tmp_path / "run")])
+    assert seen[:3] == [4, 4, 4] and seen[-1] == 2 and torch.get_num_threads() == before

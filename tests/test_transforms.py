@@ -29,7 +29,7 @@ from torchrl.envs.utils import check_env_specs
 import torchpf.transforms
 from envs.car import CarEnv
 from envs.grid import STATE_KEYS, GridNavEnv
-from torchpf import KalmanFilterTransform, ParticleFilterTransform
+from torchpf import KalmanFilterTransform, ParticleFilter, ParticleFilterTransform
 from torchpf.models import GaussianPrior, LinearGaussianDynamics, LinearGaussianObservation, StateSpaceModel
 from torchpf.transforms import seed_filters
 
@@ -334,6 +334,76 @@ def test_step_and_maybe_reset_draws_only_the_reset_rows():
             assert (nxt["pf", "_particles"][done].mean(-2) - torch.tensor([2.8, 2.8])).norm(dim=-1).max() < 0.3
         td = nxt
     assert resets > 3
+
+
+# -- fixed-seed outputs ------------------------------------------------------------------------------------
+def _seeded_partial_reset_run(obs_model, steps=40):
+    """A seeded grid run (B=16, N=40) through ``step_and_maybe_reset`` with a seeded random policy: every step's
+    output, the reset outputs, and (for the reference) the readings, controls and done masks."""
+    env = TransformedEnv(GridNavEnv(batch_size=[16], obs_model=obs_model, seed=1),
+                         ParticleFilterTransform(num_particles=40, seed=2))
+    policy = random_policy(torch.Generator().manual_seed(0), 16)
+    td = env.reset()
+    first, steps_out = td.clone(), []
+    for _ in range(steps):
+        out, td = env.step_and_maybe_reset(policy(td))
+        steps_out.append((out.clone(), td.clone()))
+    return env, first, steps_out
+
+
+# Sums over the run above, computed before the transform's reset path was rewritten (they hold to float32
+# round-off: a change in what is drawn or computed moves them by far more than the tolerance).
+PINNED = {
+    "radar": {"next_obs": 4983.963706298033, "root_obs": 5021.32119397819, "log_ev": 17590.5094666481,
+              "ess": 11261.695996522903, "particles": 5953.041355013847, "resets": 25, "collapses": 0},
+    "cartesian": {"next_obs": 4978.258970413357, "root_obs": 5016.661091078073, "log_ev": 11775.749459326267,
+                  "ess": 8536.586459040642, "particles": 5940.801603555679, "resets": 25, "collapses": 0},
+}
+
+
+@pytest.mark.parametrize("obs_model", list(PINNED))
+def test_fixed_seed_outputs_are_pinned(obs_model):
+    _, _, steps = _seeded_partial_reset_run(obs_model)
+
+    def total(key, tds):
+        return sum(t[key].double().sum().item() for t in tds)
+
+    nexts, roots = [out["next"] for out, _ in steps], [root for _, root in steps]
+    got = {"next_obs": total("observation", nexts), "root_obs": total("observation", roots),
+           "log_ev": total(("pf", "log_evidence"), nexts), "ess": total(("pf", "ess"), nexts),
+           "particles": roots[-1]["pf", "_particles"].double().sum().item(),
+           "resets": int(total("done", nexts)), "collapses": int(total(("pf", "collapses"), nexts))}
+    for key, expected in PINNED[obs_model].items():
+        assert got[key] == pytest.approx(expected, rel=1e-5, abs=0), key
+
+
+def test_transform_computes_what_the_filter_driven_by_hand_computes():
+    """Over a run with many partial resets, the transform's clouds, evidence and counters equal (bit for bit)
+    those of ``ParticleFilter.init`` / ``step`` / ``reset`` fed the same readings, controls and done masks
+    from a generator with the same seed; estimates agree to float32 round-off (the weighted mean's
+    summation order may follow the cloud's memory layout)."""
+    env, first, steps = _seeded_partial_reset_run("radar")
+    model = env.transform.model
+    flt, gen = ParticleFilter(model, num_particles=40), torch.Generator().manual_seed(2)
+
+    def check(td, state):
+        for field in ("particles", "log_weights"):
+            assert torch.equal(td["pf", f"_{field}"], getattr(state, field)), field
+        assert torch.equal(td["pf", "log_evidence"].squeeze(-1), state.log_evidence)
+        assert torch.equal(td["pf", "collapses"].squeeze(-1), state.collapses)
+        torch.testing.assert_close(td["observation"], flt.estimate(state), rtol=0, atol=1e-5)
+        torch.testing.assert_close(td["pf", "ess"].squeeze(-1), flt.ess(state), rtol=1e-5, atol=0)
+
+    state = flt.init((16,), observation=first["radar"], generator=gen)
+    check(first, state)
+    for out, root in steps:
+        state = flt.step(state, out["next", "radar"], model.control(out), generator=gen)
+        check(out["next"], state)
+        done = out["next", "done"].squeeze(-1)
+        if done.any():
+            state = flt.reset(state, done, observation=root["radar"], generator=gen)
+        check(root, state)
+    assert max(int(out["next", "done"].sum()) for out, _ in steps) >= 2  # several rows reset at one step
 
 
 # -- state_dict, clone, seeding ------------------------------------------------------------------------

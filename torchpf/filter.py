@@ -75,6 +75,22 @@ def _gather_particles(particles: Tensor, idx: Tensor) -> Tensor:
     return particles.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, d))
 
 
+def _resample_rows(particles: Tensor, rows: Tensor, ancestors: Tensor) -> Tensor:
+    """``particles [*B, N, D]`` (particle-last) with the flat ``rows [R]`` replaced by their clouds
+    gathered at ``ancestors [R, N]``; the other rows copied."""
+    n, d = particles.shape[-2:]
+    store = particles.transpose(-1, -2).reshape(-1, d, n)  # [B, D, N] view
+    picked = store.index_select(0, rows).gather(-1, ancestors.unsqueeze(-2).expand(rows.numel(), d, n))
+    return store.index_put((rows,), picked).reshape(*particles.shape[:-2], d, n).transpose(-1, -2)
+
+
+def _with_identity(drawn: Tensor, rows: Tensor, need: Tensor) -> Tensor:
+    """Ancestors ``[*B, N]``: ``drawn [R, N]`` in the flat ``rows``, the identity in the others."""
+    n = drawn.shape[-1]
+    identity = torch.arange(n, device=drawn.device).expand(need.numel(), n).clone()
+    return identity.index_put_((rows,), drawn).reshape(need.shape + (n,))
+
+
 def _empty_like_layout(t: Tensor) -> Tensor:
     """An uninitialised tensor like ``t``, particle-last (``[..., D, N]`` in memory) when ``t`` is."""
     if t.dim() >= 2 and not t.is_contiguous() and t.transpose(-1, -2).is_contiguous():
@@ -311,11 +327,19 @@ class ParticleFilter(nn.Module):
         count = int(need.sum())
         if count == 0:
             return state, False
-        every_row = count == need.numel()
-        ancestors = self._ancestors(state.log_weights, weights, need, every_row, generator)
+        rows = None if count == need.numel() else need.reshape(-1).nonzero().squeeze(-1)
+        drawn = self._draw_ancestors(state.log_weights, weights, rows, generator)
+        plain = self.gradient is None or (self.gradient == "stop_gradient" and not (
+            torch.is_grad_enabled() and state.log_weights.requires_grad))  # the resampled weights are -log N
+        if rows is not None and plain and state.particles.transpose(-1, -2).is_contiguous():
+            # Gradient-free, some rows: gather the clouds of those rows alone, copy the others.
+            particles = _resample_rows(state.particles, rows, drawn)
+            log_weights = torch.where(need.unsqueeze(-1), -math.log(self.num_particles), state.log_weights)
+            return FilterState(particles, log_weights, state.log_evidence, state.collapses), False
+        ancestors = drawn if rows is None else _with_identity(drawn, rows, need)
         log_weights = self._resampled_log_weights(state.log_weights, ancestors, need)
         particles = _gather_particles(state.particles, ancestors)
-        uniform = every_row and not log_weights.requires_grad and self.gradient != "soft"
+        uniform = rows is None and not log_weights.requires_grad and self.gradient != "soft"
         return FilterState(particles, log_weights, state.log_evidence, state.collapses), uniform
 
     def _soft_proposal(self, log_weights: Tensor) -> Tensor:
@@ -324,25 +348,22 @@ class ParticleFilter(nn.Module):
         floor = math.log((1.0 - alpha) / n) if alpha < 1.0 else -math.inf
         return torch.logaddexp(log_weights.detach() + math.log(alpha), torch.full_like(log_weights, floor))
 
-    def _ancestors(self, log_weights: Tensor, weights: Tensor, need: Tensor, every_row: bool,
-                   generator: torch.Generator | None) -> Tensor:
-        """Ancestors ``[*B, N]``: the scheme's draws in the rows that ``need [*B]`` it, the identity elsewhere.
+    def _draw_ancestors(self, log_weights: Tensor, weights: Tensor, rows: Tensor | None,
+                        generator: torch.Generator | None) -> Tensor:
+        """The scheme's ancestors for the flat ``rows`` (``[R, N]``), or for every row (``[*B, N]``) when
+        ``rows`` is ``None``: its random draws are those rows' alone.
 
         The scheme reads the state's ``weights`` (float32, floored at exp(-80) ~ 1e-35; it builds its
         CDF in float64, so counts and the never-index-N guarantee are those of exact weights), or soft
         resampling's proposal.
         """
-        n = self.num_particles
         if self.gradient == "soft":
             scheme, weights = self._resample, self._soft_proposal(log_weights)
         else:
             scheme = self._resample_weights
-        if every_row:
+        if rows is None:
             return scheme(weights, generator)
-        rows = need.reshape(-1).nonzero().squeeze(-1)
-        drawn = scheme(weights.reshape(-1, n).index_select(0, rows), generator)
-        identity = torch.arange(n, device=drawn.device).expand(need.numel(), n).clone()
-        return identity.index_put_((rows,), drawn).reshape(need.shape + (n,))
+        return scheme(weights.reshape(-1, weights.shape[-1]).index_select(0, rows), generator)
 
     def _resampled_log_weights(self, log_weights: Tensor, ancestors: Tensor, need: Tensor) -> Tensor:
         """The log-weights after resampling: ``-log N``, reweighted by soft resampling's ``w / q`` or

@@ -527,8 +527,8 @@ resampling='systematic', ess_threshold=0.5, measurement_key='measurement', prefi
         return ("ess",)
 
     def _fresh_estimate(self, flt, state) -> Tensor:
-        # The weighted mean is taken over a row-major copy of the fresh particles: the summation order (so the
-        # round-off) of a fresh row's estimate is then the one ParticleFilter.reset gives over a zero placeholder.
+        # Over a row-major copy of the fresh particles: the estimate's summation order (its round-off) is then
+        # that of a row-major cloud, which the pinned fixed-seed outputs, and so the trainers' runs, rely on.
         particles = state.particles.contiguous()
         return flt.estimate(FilterState(particles, *state[1:], weights=state.weights, ess=state.ess))
 

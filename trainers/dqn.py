@@ -47,7 +47,7 @@ from envs.car import CarEnv
 from envs.grid import GridNavEnv
 from torchpf import KalmanFilterTransform, ParticleFilterTransform
 from trainers import cli
-from trainers.rundir import RunDir, RunError, capture_rng, check_types, restore_rng, seed_everything, set_threads
+from trainers.rundir import CoreShare, RunDir, RunError, capture_rng, check_types, restore_rng, seed_everything
 
 PROG = "python -m trainers.dqn"
 DEFAULTS = configs.load("dqn")
@@ -268,7 +268,7 @@ def main(argv: list[str] | None = None) -> dict:
     """Train (or resume) one DQN run; returns its metrics, also written to ``OUT/metrics.json``."""
     args, config, run = parse(sys.argv[1:] if argv is None else list(argv))
     log = (lambda text: None) if args.quiet else (lambda text: print(text, flush=True))
-    set_threads(args.threads)
+    share = CoreShare(args.threads)
     seed_everything(args.seed)
     device = torch.device(args.device)
     try:  # the envs' own checks (noise values, a track file) fail here, before anything is written
@@ -323,6 +323,7 @@ def main(argv: list[str] | None = None) -> dict:
                               storing_device=device)
         mark = time.perf_counter()
         for data in collector:
+            share.poll()
             frames += data.numel()
             iteration += 1
             buffer.extend(data.reshape(-1))
@@ -373,6 +374,7 @@ def main(argv: list[str] | None = None) -> dict:
         from trainers.plots import dqn_run_figures
         dqn_run_figures(run.path)
     run.write_json("metrics.json", metrics)
+    share.close()
     log(f"greedy policy over {metrics['episodes']} noisy episodes: success {metrics['success_rate']:.3f}, "
         f"return {metrics['mean_return']:.1f}, obs RMSE {metrics['obs_rmse']:.3f} -> {run.path}")
     return metrics

@@ -10,11 +10,12 @@ a no-drift prediction (each reading a random walk whose step scale was measured 
 grows with the speed), and ``radar-ess``, the per-radar filter's estimate only where that radar's ESS is
 at least half its particles (the raw reading elsewhere). The study measures, at the training noise:
 
-1. accuracy against ``true_radar`` by driving phase: *turning* (the step's action turned), *approach* (not
-   turning, the true front reading below ``--wall-px`` and closing), *straight* (the rest), and by steps
-   since the last turn (the lag): RMSE and bias (mean signed error) per radar, the share of the MSE that
-   is bias, the lag-1 autocorrelation of the error (white noise: 0) and the slope of the estimate on the
-   true reading (1: the input follows the road). On drives of the scripted centering driver (which reads
+1. accuracy against ``true_radar`` by driving phase: *turning* (in a bend: a net turn of 20 deg or more over
+   the last 3 actions, so that weaving left-right counts as straight), *approach* (not turning, the true front
+   reading below ``--wall-px`` and closing), *straight* (the rest), and by steps since the last bend (the
+   lag): RMSE and bias (mean signed error) per radar, the share of the MSE that is bias, the lag-1
+   autocorrelation of the error (white noise: 0) and the slope of the estimate on the true reading (1: the
+   input follows the road). On drives of the scripted centering driver (which reads
    the true radar, so every source sees one trajectory) and on the NEAT winners' own drives; every source
    is filtered offline from the same raw readings and controls, with the in-loop filter's seed;
 2. the inputs the net sees (reading / ``radar.input_scale``): mean, std, share at the max range and outside
@@ -59,6 +60,7 @@ NO_PHASE = -1                # the reset reading: no action led to it
 FRONT = 2                    # index of the 0 deg radar
 RADARS = ("-90", "-45", "0", "45", "90")
 MAX_LAG = 5                  # steps since the last turn, the last bin holding MAX_LAG and more
+TURN_WINDOW, TURN_MIN = 3, 2  # "in a bend": a net turn of 2 x 10 deg or more over the last 3 actions
 CALIBRATION_SEED = 2024      # the noise-free drive that sets the random-walk prediction's step scale
 
 
@@ -290,26 +292,34 @@ def _filter_output(source: Source, model, flt, state, raw: torch.Tensor) -> torc
     return estimate
 
 
+def net_turning(action: torch.Tensor, window: int = TURN_WINDOW, min_turns: int = TURN_MIN) -> torch.Tensor:
+    """``[T, B]``: the car is in a bend after action ``t``: its heading changed by at least ``min_turns`` turn
+    steps (10 deg each) over the last ``window`` actions, net of left-right alternation (NEAT's winners weave:
+    they turn on most steps while driving straight on average)."""
+    sign = (action == LEFT).long() - (action == RIGHT).long()
+    total = torch.cat([torch.zeros_like(sign[:1]), sign.cumsum(0)])
+    start = (torch.arange(1, action.shape[0] + 1) - window).clamp_min(0)
+    return (total[1:] - total[start]).abs() >= min_turns
+
+
 def classify_phases(action: torch.Tensor, true: torch.Tensor, wall_px: float) -> torch.Tensor:
-    """The driving phase ``[T+1, B]`` of each reading ``true [T+1, B, 5]`` from the action ``[T, B]`` that led
-    to it: ``TURNING`` (turned left or right), ``APPROACH`` (did not turn; the true front reading is below
+    """The driving phase ``[T+1, B]`` of each reading ``true [T+1, B, 5]`` after the actions ``[T, B]``:
+    ``TURNING`` (:func:`net_turning`: in a bend), ``APPROACH`` (not turning; the true front reading is below
     ``wall_px`` and shorter than the step before), ``STRAIGHT`` (the rest); ``NO_PHASE`` for the reset reading."""
     if action.shape[0] + 1 != true.shape[0] or action.shape[1:] != true.shape[1:-1]:
         raise ValueError(f"action {tuple(action.shape)} must be [T, B] for readings {tuple(true.shape)} [T+1, B, 5]")
-    turning = (action == LEFT) | (action == RIGHT)
     front = true[..., FRONT]
     closing = (front[1:] < wall_px) & (front[1:] < front[:-1])
     phases = torch.full(true.shape[:-1], NO_PHASE, dtype=torch.long)
-    phases[1:] = torch.where(turning, TURNING, torch.where(closing, APPROACH, STRAIGHT))
+    phases[1:] = torch.where(net_turning(action), TURNING, torch.where(closing, APPROACH, STRAIGHT))
     return phases
 
 
 def steps_since_turn(action: torch.Tensor, max_lag: int = MAX_LAG) -> torch.Tensor:
-    """``[T+1, B]``: steps since the last turning action (0: this reading follows a turn), clipped at
-    ``max_lag``; ``NO_PHASE`` for the reset reading and before the first turn."""
+    """``[T+1, B]``: steps since the car was last in a bend (:func:`net_turning`; 0: it is), clipped at
+    ``max_lag``; ``NO_PHASE`` for the reset reading and before the first bend."""
     t = torch.arange(1, action.shape[0] + 1).unsqueeze(-1).expand_as(action)
-    turning = (action == LEFT) | (action == RIGHT)
-    last = torch.where(turning, t, torch.full_like(t, -1)).cummax(0).values
+    last = torch.where(net_turning(action), t, torch.full_like(t, -1)).cummax(0).values
     lag = torch.where(last >= 0, (t - last).clamp_max(max_lag), torch.full_like(t, NO_PHASE))
     return torch.cat([torch.full_like(lag[:1], NO_PHASE), lag])
 
@@ -783,7 +793,7 @@ def figure_lag(study: dict, path: Path) -> None:
             xs = [k for k in range(MAX_LAG + 1) if a["lag"][str(k)]["rmse_mean"] is not None]
             ax.plot(xs, [a["lag"][str(k)]["rmse_mean"] for k in xs], marker="o", label=SOURCES[n].label)
         ax.set_xticks(range(MAX_LAG + 1), [*map(str, range(MAX_LAG)), f"{MAX_LAG}+"])
-        ax.set_xlabel("steps since the last turn (0: the turning step)")
+        ax.set_xlabel("steps since the last bend (0: in one)")
         ax.set_ylabel("RMSE (px, RMS over radars)")
         ax.set_title(title)
         ax.grid(alpha=0.3)
@@ -896,8 +906,9 @@ def summary_markdown(study: dict) -> str:
     """The summary tables of ``study`` (what ``STUDY.md`` holds)."""
     cfg = study["config"]
     lines = ["# Per-radar filter and NEAT: measured", "",
-             f"Noise {cfg['angle_noise']:g} deg / {cfg['distance_noise']:g} px; phases: turning (the action turned), "
-             f"approach (not turning, true front < {cfg['wall_px']:g} px and closing), straight (the rest).", ""]
+             f"Noise {cfg['angle_noise']:g} deg / {cfg['distance_noise']:g} px; phases: turning (a net turn of "
+             f"{10 * TURN_MIN} deg or more over the last {TURN_WINDOW} actions), approach (not turning, true front < "
+             f"{cfg['wall_px']:g} px and closing), straight (the rest).", ""]
 
     def accuracy_table(title, acc):
         lines.extend([f"## Accuracy against the true radar: {title}", "",
@@ -918,7 +929,7 @@ def summary_markdown(study: dict) -> str:
         first = next(iter(acc.values()))
         lines.extend(["", "Share of readings by phase: " + ", ".join(
             f"{p} {100 * first['phase_share'][p]:.0f} %" for p in PHASES) + ".", "",
-            "RMSE by steps since the last turn (0 = the turning step):", "",
+            "RMSE by steps since the car was last in a bend (0 = in one):", "",
             "| source | " + " | ".join([*map(str, range(MAX_LAG)), f"{MAX_LAG}+"]) + " |",
             "|" + " --- |" * (MAX_LAG + 2)])
         for n, a in acc.items():

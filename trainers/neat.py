@@ -99,7 +99,8 @@ def build_parser(d: dict) -> cli.OneLineParser:
                        help="several runs side by side in one batched env, each in OUT/seed-<k>/")
     p.add_argument("--device", type=cli.device_arg, default=d["device"], help="of the env, filter and networks")
     p.add_argument("--dtype", choices=sorted(DTYPES), default=d["dtype"], help="of the batched networks")
-    p.add_argument("--threads", type=cli.non_negative_int, default=d["threads"], help="torch CPU threads (0: default)")
+    p.add_argument("--threads", type=cli.non_negative_int, default=d["threads"],
+                   help="torch CPU threads (0: an even share of torch's default among the runs on the machine)")
     p.add_argument("--out", type=Path, default=None,
                    help="run directory (default runs/neat-<filter>-s<seed>, or runs/neat-<filter>-seeds)")
     p.add_argument("--resume", type=Path, default=None, help="continue the run in this directory, as saved")
@@ -186,7 +187,7 @@ def main(argv: list[str] | None = None) -> dict:
             saved, several = open_saved(known.resume, {k: d[k] for k in EXPERIMENT})
             d |= {k: saved[0][1][k] for k in EXPERIMENT if k in saved[0][1]}
         args = build_parser(d).parse_args(config_words(known.config) + argv)
-        rundir.set_threads(args.threads)
+        share = rundir.CoreShare(args.threads)
         seeds = run_seeds(args, d, saved, several)
         cfg = {k: getattr(args, k) for k in EXPERIMENT} | {"input_scale": configs.load("car")["radar"]["input_scale"]}
         if saved is None:
@@ -243,6 +244,7 @@ def main(argv: list[str] | None = None) -> dict:
     drives = evaluator.returns(winners, config, [s[2] for s in draws], episodes=1, record_pose=True)
     metrics = {r.seed: finish(r, args, wall, (trained[i][0], evaluator), (higher[i][0], higher_noise), drives[i])
                for i, r in enumerate(runs)}
+    share.close()
     return metrics if args.seeds is not None or several else metrics[runs[0].seed]
 
 

@@ -5,6 +5,7 @@ Run it::
     python -m trainers.qtable --filter pf                   # the paper's run: 30 000 episodes, 500 particles
     python -m trainers.qtable --filter none --obs-model cartesian --obs-sigma 0.5
     python -m trainers.qtable --resume runs/qtable-pf-0     # continue an interrupted run
+    python -m trainers.qtable --filter pf --seeds 1 2 3 --out runs/qtable-pf   # runs/qtable-pf/seed-1/ ... seed-3/
 
 Defaults: ``configs/qtable.yaml`` over ``configs/grid.yaml``; ``--config FILE`` replaces any of its keys. The
 agent's state is its position estimate (``observation``: the raw measurement, or the (extended) Kalman or
@@ -26,6 +27,12 @@ also the next node. Rewards and success come from the true state. Choices where 
   over ``eval_episodes`` fresh noisy episodes (Wilson interval), a random policy's beside it.
 * Checkpoints hold the Q-table, counters, logs, every RNG state and the carried tensordict (the env's episode
   state, the filter's clouds): ``--resume`` continues bit for bit.
+* Threads: ``threads: 0`` (the default) shares torch's default thread count evenly among the runs of this
+  trainer on the machine and re-counts them as they come and go (:class:`CoreShare`); a run alone keeps
+  torch's default. ``--seeds`` runs its seeds one after another here, or ``--workers`` at once on a local Ray
+  with one thread each; the seeds do not share a batched env (each seed's noise would need its own
+  generator inside one batch, and the particle filter at this batch is throughput-bound: more rows cost
+  proportionally more).
 
 Run directory (default ``runs/qtable-<filter>-<seed>``): ``config.json``, ``checkpoint.pt``, ``episodes.pt``
 (return, success, length per episode), ``q_table.pt``, ``eval.json`` (with the greedy policy's first path),
@@ -35,11 +42,13 @@ figures, and ``metrics.json`` last.
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import time
 
 import numpy as np
 import torch
+import yaml
 from tensordict import TensorDict
 
 import configs
@@ -48,14 +57,17 @@ from trainers import cli
 from trainers.cli import fail
 from trainers.evaluate import FILTERS, base_env, evaluate, make_grid_env
 from trainers.rundir import (
+    CONFIG,
+    CoreShare,
     RunDir,
     RunError,
+    atomic_write_text,
     capture_rng,
     check_types,
+    config_diff,
     json_ready,
     restore_rng,
     seed_everything,
-    set_threads,
 )
 from trainers.stats import phase_stats, sliding_mean
 
@@ -103,10 +115,16 @@ def build_parser(d: dict) -> argparse.ArgumentParser:
     add("--checkpoint-every", "episodes between checkpoints", type=cli.positive_int)
     add("--log-every", "episodes between progress lines", type=cli.positive_int)
     add("--figures", "draw the run's figures at the end", action=flag_on)
-    add("--seed", "seed of every generator", type=cli.seed_int)
-    add("--threads", "torch CPU threads (0: torch's default)", type=cli.non_negative_int)
+    seeds = p.add_mutually_exclusive_group()
+    seeds.add_argument("--seed", type=cli.seed_int, default=d["seed"], help="seed of every generator")
+    seeds.add_argument("--seeds", type=cli.seed_int, nargs="+", metavar="K", default=None,
+                       help="one run per seed, each in OUT/seed-<k>/ exactly as --seed k writes it alone")
+    p.add_argument("--workers", type=cli.non_negative_int, default=0,
+                   help="with --seeds: runs at once on a local Ray, one thread each (0: one after another here)")
+    add("--threads", "torch CPU threads (0: an even share of torch's default among the runs of this trainer on "
+                     "the machine, re-counted while it runs)", type=cli.non_negative_int)
     add("--device", "torch device", type=cli.device_arg)
-    p.add_argument("--out", help="run directory (default runs/qtable-<filter>-<seed>)")
+    p.add_argument("--out", help="run directory (default runs/qtable-<filter>-<seed>, or runs/qtable-<filter>-seeds)")
     p.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR with its saved config (flags ignored)")
     p.add_argument("--stop-after", type=cli.positive_int, metavar="EPISODES",
@@ -194,6 +212,10 @@ def main(argv: list[str] | None = None) -> dict | None:
     args, cfg = parse_args(sys.argv[1:] if argv is None else list(argv))
     if args.resume is not None and args.config is not None:
         fail(PROG, "--config cannot be given with --resume (a resumed run keeps its config.json)")
+    if args.seeds is not None:
+        return run_seeds(args, cfg)
+    if args.workers:
+        fail(PROG, "--workers needs --seeds (it is how many of the seeds' runs go at once)")
     try:
         if args.resume is not None:
             run, cfg = RunDir.resume(args.resume, training_defaults())
@@ -205,11 +227,69 @@ def main(argv: list[str] | None = None) -> dict | None:
             run, ckpt = RunDir.start(out, cfg, overwrite=args.overwrite), None
     except (RunError, ValueError) as exc:
         fail(PROG, exc)
-    progress = not args.quiet
+    share = CoreShare(cfg["threads"])
+    try:
+        return train(cfg, run, ckpt, share, progress=not args.quiet, stop_after=args.stop_after)
+    finally:
+        share.close()
 
+
+def run_seeds(args: argparse.Namespace, cfg: dict) -> dict[int, dict]:
+    """``--seeds K1 K2 ...``: one run per seed in ``OUT/seed-<k>/``, each exactly the run ``--seed k`` writes
+    alone (the shared config in ``OUT/config.yaml``), one after another in this process or ``--workers`` at
+    once (:func:`trainers.experiments.run_units`: finished runs are kept, interrupted ones resumed; a run of
+    another config is replaced only with ``--overwrite``). Returns ``{seed: metrics}``."""
+    from trainers.experiments import Unit, run_units
+
+    if args.resume is not None:
+        fail(PROG, "--seeds cannot be given with --resume (run the --seeds command again: it resumes its runs)")
+    twice = sorted({k for k in args.seeds if args.seeds.count(k) > 1})
+    if twice:
+        fail(PROG, f"--seeds: seed {twice[0]} appears twice; expected distinct seeds")
+    try:
+        check_config(cfg)
+    except ValueError as exc:
+        fail(PROG, exc)
+    out = cli.writable_dir(args.out or f"runs/qtable-{cfg['filter']}-seeds", PROG)
+    units = []
+    for k in sorted(args.seeds):
+        unit_dir = out / f"seed-{k}"
+        run = RunDir(unit_dir)
+        if run.file(CONFIG).exists():
+            try:
+                differ = config_diff(run.read_json(CONFIG), {**cfg, "seed": k})
+            except RunError:
+                differ = ["config.json"]
+            if args.overwrite or differ:
+                if not args.overwrite:
+                    fail(PROG, f"{unit_dir}: holds a run of another config ({differ[0]} differs); pass --overwrite "
+                               "to replace it")
+                shutil.rmtree(unit_dir)
+        argv = ["--config", str(out / "config.yaml"), "--seed", str(k), *(["--quiet"] if args.quiet else []),
+                *(["--stop-after", str(args.stop_after)] if args.stop_after else [])]
+        units.append(Unit(f"seed-{k}", "qtable", argv, unit_dir, {"seed": k}))
+    atomic_write_text(out / "config.yaml", yaml.safe_dump({k: v for k, v in cfg.items() if k != "seed"},
+                                                          sort_keys=False))
+    results = run_units(units, workers=args.workers, progress=not args.quiet)
+    failed = [f"seed-{u.meta['seed']}: {results[u.name]['error']}" for u in units
+              if results[u.name]["status"] == "failed"]
+    if failed:
+        fail(PROG, f"{len(failed)} of {len(units)} runs failed ({'; '.join(failed)}); see OUT/seed-<k>/unit.log")
+    metrics = {u.meta["seed"]: results[u.name]["metrics"] for u in units}
+    if not args.quiet:
+        for k, m in metrics.items():
+            if m is not None:
+                print(f"[qtable {cfg['filter']} seeds] seed {k}: greedy success {100 * m['eval']['success_rate']:.2f}% "
+                      f"in {out / f'seed-{k}'}", flush=True)
+    return metrics
+
+
+def train(cfg: dict, run: RunDir, ckpt: dict | None, share: CoreShare, progress: bool = True,
+          stop_after: int | None = None) -> dict | None:
+    """The run itself (see the module docstring): train from ``ckpt`` (or afresh), evaluate, write the run's
+    files; ``None`` when stopped at a checkpoint by ``stop_after``."""
     # ---- seeding, threads, env
     seed, B, device = cfg["seed"], cfg["num_envs"], torch.device(cfg["device"])
-    set_threads(cfg["threads"])
     seed_everything(seed)
     env = make_grid_env(cfg["env"], cfg["filter"], B, seed, cfg["num_particles"], device)
     grid = base_env(env)
@@ -244,6 +324,7 @@ def main(argv: list[str] | None = None) -> dict | None:
     start, cpu_start = time.perf_counter(), time.process_time()
     with torch.no_grad():
         while counters["finished"] < total:
+            share.poll()
             s = state_index(td["observation"], td["target_index"], grid, cfg)
             eps = epsilon_at(cfg, counters["finished"])
             explore = torch.rand(B, generator=agent_gen, device=device) < eps
@@ -274,7 +355,7 @@ def main(argv: list[str] | None = None) -> dict | None:
             if next_ckpt <= counters["finished"] < total:
                 next_ckpt = (counters["finished"] // every + 1) * every
                 checkpoint()
-                if args.stop_after is not None and counters["finished"] >= args.stop_after:
+                if stop_after is not None and counters["finished"] >= stop_after:
                     if progress:
                         print(f"[{label}] stopped after {counters['finished']} episodes; continue with --resume "
                               f"{run.path}", flush=True)

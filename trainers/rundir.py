@@ -13,17 +13,26 @@ run whose ``config.json`` was edited since is refused, naming the key.
 
 from __future__ import annotations
 
+import itertools
 import json
+import math
 import os
 import pickle
 import random
 import sys
+import tempfile
+import time
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+try:
+    import fcntl
+except ImportError:  # Windows: no advisory locks, every run counts only itself
+    fcntl = None
 
 CONFIG = "config.json"
 METRICS = "metrics.json"
@@ -122,10 +131,85 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
 
 
-def set_threads(threads: int) -> None:
-    """``torch.set_num_threads(threads)``; 0 leaves torch's default."""
-    if threads > 0:
-        torch.set_num_threads(threads)
+THREADS_RECHECK_S = 0.5  # how often a run with the default thread rule re-counts the runs sharing the machine
+
+
+class CoreShare:
+    """The default thread rule (``threads: 0``): a run uses its even share of the cores, re-counted as runs come and go.
+
+    While it runs, every run of the trainers holds an exclusive lock (``fcntl.flock``) on a file of its own in
+    ``directory`` (default ``torchpf-runs-<user id>`` in the temp dir); the system drops a lock when its process
+    ends, however it ends. :meth:`poll` counts the locks held and sets ``max(1, cores // runs)`` threads, where
+    ``cores`` defaults to torch's own thread count at the start (the cores the process may use, or
+    ``OMP_NUM_THREADS``): a run alone keeps torch's default, runs started together split the cores instead of
+    each spinning ``cores`` threads on them. ``threads > 0`` sets that many threads and keeps them (the run
+    still counts for the others). Without ``fcntl`` (Windows), or when ``directory`` cannot be written, a run
+    counts only itself. :meth:`close` releases the lock and restores the thread count found at the start. The
+    thread count does not change a run's results.
+    """
+
+    def __init__(self, threads: int = 0, directory: str | Path | None = None, recheck_s: float = THREADS_RECHECK_S,
+                 cores: int | None = None):
+        self.start_threads = torch.get_num_threads()
+        self.cores = self.start_threads if cores is None else cores
+        self.fixed, self.recheck_s, self._last = threads > 0, recheck_s, -math.inf
+        user = os.getuid() if hasattr(os, "getuid") else "user"
+        self.directory = Path(tempfile.gettempdir()) / f"torchpf-runs-{user}" if directory is None else Path(directory)
+        self._lock = self._acquire()
+        self.threads = threads if self.fixed else self.cores
+        torch.set_num_threads(self.threads)
+        self.poll(force=True)
+
+    def _acquire(self):
+        """An open file of ``directory`` whose lock this process holds (``None`` without ``fcntl`` or when the
+        directory cannot be written: the run then counts only itself)."""
+        if fcntl is None:
+            return None
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            for i in itertools.count():
+                f = open(self.directory / f"run-{i}.lock", "a")  # held open until close()
+                try:
+                    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    return f
+                except BlockingIOError:
+                    f.close()
+        except OSError:
+            return None
+
+    def runs(self) -> int:
+        """How many runs hold a lock in ``directory`` now, this one included."""
+        if self._lock is None:
+            return 1
+        held = 1
+        for path in self.directory.glob("run-*.lock"):
+            if path.name != Path(self._lock.name).name:
+                try:
+                    with open(path, "a") as f:
+                        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                        fcntl.flock(f, fcntl.LOCK_UN)
+                except BlockingIOError:
+                    held += 1
+                except OSError:  # gone or unreadable: not a run
+                    pass
+        return held
+
+    def poll(self, force: bool = False) -> int:
+        """Re-count the runs (at most every ``recheck_s`` seconds unless ``force``); set and return the threads."""
+        now = time.monotonic()
+        if not self.fixed and (force or now - self._last >= self.recheck_s):
+            self._last = now
+            threads = max(1, self.cores // self.runs())
+            if threads != self.threads:
+                torch.set_num_threads(threads)
+                self.threads = threads
+        return self.threads
+
+    def close(self) -> None:
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+        torch.set_num_threads(self.start_threads)
 
 
 def capture_rng(generators: dict[str, torch.Generator | None] | None = None) -> dict:
