@@ -7,6 +7,11 @@ replacing the tutorial's loop would; ours runs the whole population in one ``Car
 ``P * K``. The genomes come from a few evolved generations (so cars drive for a while instead of
 crashing at once); mean episode length is printed next to the times. Then a population of 1000.
 
+The paper's run itself (``--parts paper``): its evolution time after start-up (the trainer's ``wall_s``) with
+the per-radar filter (target: at most 6 s) and the pose filter (``--pf-model pose``, target: at most 20 s),
+beside the same run without a filter; a missed target prints its ceiling: the seconds per batched env step at
+the paper's population (measured here, 30 cars driving) against the steps the run took.
+
 Last, many seeds in one batch: the paper's NEAT run (``--filter pf --generations 20 --episodes-per-genome 1
 --angle-noise 20 --distance-noise 50``) for one seed and for ten seeds side by side (``--seeds 1 ... 10``),
 each a fresh ``python -m trainers.neat`` process with one thread; target: ten seeds in at most 3x the wall
@@ -14,6 +19,7 @@ time of one. The machine's load average is printed beside it (other jobs on the 
 
     python -m benchmarks.neat                 # default, about 2 minutes on 2 cores, then the seeds part
     python -m benchmarks.neat --filter pf     # with the per-radar particle filter on both sides
+    python -m benchmarks.neat --parts paper   # the paper run with each filter model (minutes with the pose filter)
     python -m benchmarks.neat --parts seeds   # only the seeds part (the paper run: minutes)
 """
 
@@ -32,6 +38,7 @@ from pathlib import Path
 
 import neat
 import torch
+from torchrl.envs.utils import step_mdp
 
 import configs
 from trainers import neat_batch as nb
@@ -40,14 +47,13 @@ from trainers.neat_state import load_config
 PAPER_RUN = ["--filter", "pf", "--generations", "20", "--episodes-per-genome", "1", "--angle-noise", "20",
              "--distance-noise", "50"]
 SEEDS_TARGET = 3.0  # ten seeds side by side in at most this many times the wall time of one
+PAPER_TARGETS = {"radar": 6.0, "pose": 20.0}  # seconds of evolution of the paper run, per filter model
 
 
 def baseline_generation(genomes, config, filter_name, noise, max_steps, seed) -> tuple[float, torch.Tensor]:
     """neat-python's way: one genome at a time, ``activate`` per step, a batch-1 env."""
     scale = configs.load("car")["radar"]["input_scale"]
     env = nb.make_env(1, filter_name, "default", noise[0], noise[1], max_steps, "radar", "cpu")
-    from torchrl.envs.utils import step_mdp
-
     returns = torch.zeros(len(genomes), dtype=torch.float64)
     lengths = torch.zeros(len(genomes), dtype=torch.long)
     start = time.perf_counter()
@@ -68,11 +74,9 @@ def baseline_generation(genomes, config, filter_name, noise, max_steps, seed) ->
     return time.perf_counter() - start, returns, lengths
 
 
-def step_seconds(batch, filter_name, noise, max_steps, steps=100) -> float:
+def step_seconds(batch, filter_name, noise, max_steps, steps=100, pf_model="radar") -> float:
     """Seconds per ``env.step`` + ``step_mdp`` of a batch-``batch`` env (random actions)."""
-    from torchrl.envs.utils import step_mdp
-
-    env = nb.make_env(batch, filter_name, "default", noise[0], noise[1], max_steps, "radar", "cpu")
+    env = nb.make_env(batch, filter_name, "default", noise[0], noise[1], max_steps, pf_model, "cpu")
     nb.seed_env(env, 0)
     td = env.reset()
     start = time.perf_counter()
@@ -124,6 +128,30 @@ def timed_run(flags: list[str], out: Path) -> dict:
             "evolution": metrics[0]["wall_s"], "runs": len(metrics)}
 
 
+def paper_part() -> None:
+    """The paper's NEAT run without a filter and with each filter model: evolution seconds against the targets."""
+    print(f"\nthe paper's NEAT run ({' '.join(PAPER_RUN)}), one thread, evolution seconds after start-up; "
+          f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    flags = {"none": ["--filter", "none"], "radar": ["--pf-model", "radar"], "pose": ["--pf-model", "pose"]}
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = {name: timed_run(f, Path(tmp) / name) for name, f in flags.items()}
+    print(f"{'':<24} {'wall s':>9} {'CPU s':>9} {'evolution s':>12}")
+    for name, r in runs.items():
+        line = f"{name:<24} {r['wall']:9.1f} {r['cpu']:9.1f} {r['evolution']:12.1f}"
+        target = PAPER_TARGETS.get(name)
+        if target is not None:
+            line += f"   target <= {target:g} s: {'met' if r['evolution'] <= target else 'NOT met'}"
+        print(line, flush=True)
+        if target is not None and r["evolution"] > target:
+            noise = [float(PAPER_RUN[PAPER_RUN.index(f) + 1]) for f in ("--angle-noise", "--distance-noise")]
+            step = step_seconds(30, "pf", noise, 500, pf_model=name)
+            steps = r["evolution"] / step
+            print(f"    ceiling: a step of 30 cars takes {step * 1e3:.2f} ms here, so the run took about "
+                  f"{steps:,.0f} batched steps (neat-python's own work counted as steps); {target:g} s allows "
+                  f"{target / steps * 1e3:.2f} ms per step", flush=True)
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+
 def seeds_part(num_seeds: int) -> None:
     """The paper's NEAT run for one seed, then for ``num_seeds`` side by side; the ratio against the target."""
     seeds = [str(k) for k in range(1, num_seeds + 1)]
@@ -154,14 +182,18 @@ def main(argv=None) -> None:
     p.add_argument("--big-pop", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads for both sides (0: torch's default)")
-    p.add_argument("--parts", nargs="+", choices=["generation", "seeds"], default=["generation", "seeds"],
-                   help="generation: one generation against neat-python's loop; seeds: many seeds in one batch")
+    p.add_argument("--parts", nargs="+", choices=["generation", "paper", "seeds"],
+                   default=["generation", "paper", "seeds"],
+                   help="generation: one generation against neat-python's loop; paper: the paper's run with each "
+                        "filter model; seeds: many seeds in one batch")
     p.add_argument("--num-seeds", type=int, default=10, help="seeds side by side in the seeds part")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     if "generation" in args.parts:
         generation_part(args)
+    if "paper" in args.parts:
+        paper_part()
     if "seeds" in args.parts:
         seeds_part(args.num_seeds)
 

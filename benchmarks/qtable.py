@@ -1,7 +1,7 @@
-"""Speed of the batched Q-learning trainer against the paper's way (SPEC "Speed baselines").
+"""Speed of the batched Q-learning trainer against the paper's way, and the paper's run against its target.
 
-    python -m benchmarks.qtable                       # pf and none, radar model, 500 particles
-    python -m benchmarks.qtable --filters pf --batched-episodes 5000 --sequential-episodes 40
+    python -m benchmarks.qtable                       # pf and none, radar model, 500 particles; then the paper run
+    python -m benchmarks.qtable --filters pf --batched-episodes 5000 --sequential-episodes 40 --no-paper
 
 The batched side is :func:`trainers.qtable.main` itself (``num_envs`` episodes at once, the TorchRL env
 with the filter transform). The baseline is the paper's loop made fair: one episode at a time, one env
@@ -12,7 +12,11 @@ random actions), so their episodes have the same length distribution and episode
 Besides the ratio it prints the ceiling batching can reach with the same arithmetic: the baseline's
 time per step divided by the time NumPy spends per particle on the same filter step at a large particle
 count (where call overhead vanishes) times the particle count. A ratio above that ceiling would need
-faster arithmetic, not more batching (SPEC: the 50x target may lie above it).
+faster arithmetic, not more batching (a 50x target may lie above it).
+
+Last, the paper's run itself (``python -m trainers.qtable --filter F`` with its defaults: 30 000 episodes)
+for each arm: its training seconds (``train_time_s``) against the target of at most 12 s per arm; for a missed
+target, its ceiling: the particle updates the run made against the filter's throughput in this run.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ import numpy as np
 from benchmarks.baselines import NumpyParticleFilter
 from envs.grid import GridNavEnv
 from trainers import qtable
+
+PAPER_TARGET_S = 12.0  # seconds of training per arm of the paper's run
 
 
 class NumpyGrid:
@@ -131,6 +137,7 @@ def main(argv=None):
     p.add_argument("--num-envs", type=int, default=d["num_envs"])
     p.add_argument("--num-particles", type=int, default=d["num_particles"])
     p.add_argument("--threads", type=int, default=d["threads"])
+    p.add_argument("--no-paper", dest="paper", action="store_false", help="skip the paper's run of each arm")
     args = p.parse_args(argv)
     print(f"grid Q-learning, radar model, {args.num_particles} particles, epsilon fixed at 1 (random actions); "
           f"batched: {args.batched_episodes} episodes x {args.num_envs} envs at once; sequential NumPy: "
@@ -158,6 +165,28 @@ def main(argv=None):
                      f"-> at most {ceiling:.1f}x from batching alone; batched torch reaches "
                      f"{1e9 / (b_sps * args.num_particles):.1f} ns/particle-step "
                      f"({b_sps * args.num_particles / 1e6:.1f} M particle-updates/s)")
+        print(line, flush=True)
+    if args.paper:
+        paper_runs(args.threads)
+
+
+def paper_runs(threads: int) -> None:
+    """The paper's run of each arm (the trainer's defaults): training seconds against the target."""
+    print(f"\nthe paper's run (python -m trainers.qtable --filter F, defaults), --threads {threads}: training "
+          f"seconds per arm, target <= {PAPER_TARGET_S:g} s")
+    for flt in ("none", "kf", "pf"):
+        with tempfile.TemporaryDirectory() as tmp:
+            m = qtable.main(["--filter", flt, "--threads", str(threads), "--no-figures", "--quiet", "--out", tmp])
+        t = m["train_time_s"]
+        line = (f"{flt:>4}: {t:6.1f} s of training (CPU {m['train_cpu_time_s']:6.1f} s), greedy success "
+                f"{100 * m['eval']['success_rate']:.2f} %   target <= {PAPER_TARGET_S:g} s: "
+                f"{'met' if t <= PAPER_TARGET_S else 'NOT met'}")
+        if flt == "pf" and t > PAPER_TARGET_S:
+            n = qtable.training_defaults()["num_particles"]
+            updates = m["env_steps"] * n
+            line += (f"\n      ceiling: {m['env_steps']:,} env-steps x {n} particles = {updates / 1e6:.0f} M particle "
+                     f"updates; {PAPER_TARGET_S:g} s needs {updates / PAPER_TARGET_S / 1e6:.0f} M/s, this run made "
+                     f"{updates / t / 1e6:.0f} M/s (filter and env together)")
         print(line, flush=True)
 
 

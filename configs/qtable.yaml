@@ -12,6 +12,10 @@ filter: pf                   # none | pf | kf
 episodes: 30000
 num_particles: 500
 num_envs: 1024               # episodes run at once (8 to 2048 gave the same success rates)
+noise_guess: 1.0             # the particle filter starts from this x the true sensor sigmas
+fit_noise: false             # fit the particle filter's sensor sigmas online from its own readings
+fit_every: 10                # filter steps per online noise-fit step
+fit_lr: 0.02                 # Adam learning rate of the online noise fit, on the log-sigmas
 alpha: 0.001                 # learning rate
 gamma: 0.999                 # discount
 epsilon_start: 1.0           # epsilon = start * (end / start) ** (finished episodes / episodes)

@@ -70,3 +70,60 @@ def random_walk():
 @pytest.fixture
 def simulate():
     return simulate_random_walk
+
+
+# ---- CUDA -------------------------------------------------------------------------------------------
+# A test that has a CUDA case takes ``@pytest.mark.parametrize("device", DEVICES)``: the "cpu" case runs the same
+# code with device="cpu" passed explicitly; the "cuda" case (marked ``cuda``) runs where a GPU exists and is
+# skipped elsewhere. The end of the run says which happened.
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.cuda)]
+_CUDA_TWINS = pytest.StashKey[dict]()
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "cuda: needs a CUDA device (skipped without one); see DEVICES in conftest.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Skip the ``cuda`` tests without a GPU, and pair each with its ``device="cpu"`` twin (same test, same other
+    parameters) for the summary."""
+    def key(item, device):
+        params = getattr(getattr(item, "callspec", None), "params", {})
+        return item.module.__name__, item.originalname, device, tuple(
+            sorted((k, repr(v)) for k, v in params.items() if k != "device"))
+
+    by_key = {key(item, getattr(getattr(item, "callspec", None), "params", {}).get("device")): item.nodeid
+              for item in items}
+    twins = {item.nodeid: by_key.get(key(item, "cpu")) for item in items if item.get_closest_marker("cuda")}
+    config.stash[_CUDA_TWINS] = twins
+    if twins and not torch.cuda.is_available():
+        skip = pytest.mark.skip(reason="no CUDA device (its device='cpu' case runs the same code)")
+        for item in items:
+            if item.nodeid in twins:
+                item.add_marker(skip)
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    twins = config.stash.get(_CUDA_TWINS, {})
+    if not twins:
+        return
+    outcome = {}
+    for name in ("failed", "error", "passed", "skipped"):  # a failure in any phase is the test's outcome
+        for report in terminalreporter.stats.get(name, []):
+            if getattr(report, "nodeid", None) is not None:
+                outcome.setdefault(report.nodeid, name)
+    twins = {n: t for n, t in twins.items() if n in outcome}  # those deselected (-k, -m) are not counted
+    if not twins:
+        return
+    if torch.cuda.is_available():
+        failed = sum(outcome[n] in ("failed", "error") for n in twins)
+        line = f"CUDA: {len(twins)} tests ran on {torch.cuda.get_device_name()} ({failed} failed)"
+    else:
+        cpu = [outcome.get(t, "not run") if t is not None else "missing" for t in twins.values()]
+        line = f"CUDA: no GPU, {len(twins)} CUDA tests skipped; "
+        if all(o == "passed" for o in cpu):
+            line += f"their code paths ran on device='cpu' ({len(cpu)} cpu cases passed)"
+        else:
+            counts = {o: cpu.count(o) for o in ("passed", "failed", "error", "skipped", "not run", "missing")}
+            line += "their cpu cases: " + ", ".join(f"{n} {o}" for o, n in counts.items() if n)
+    terminalreporter.write_line(line)

@@ -25,11 +25,11 @@ path="${module//.//}.py"
 select=
 case "$module" in
     torchpf.resampling) tests="test_resampling.py test_filter.py test_mutation_kills_torchpf.py" ;;
-    torchpf.filter)     tests="test_filter.py test_resampling.py test_fit.py test_mutation_kills_torchpf.py" ;;
+    torchpf.filter)     tests="test_filter.py test_resampling.py test_mutation_kills_torchpf.py" ;;
     torchpf.kalman)     tests="test_kalman.py test_transforms.py test_mutation_kills_torchpf.py" ;;
-    torchpf.models)     tests="test_filter.py test_kalman.py test_transforms.py test_mutation_kills_torchpf.py" ;;
-    torchpf.transforms) tests="test_transforms.py test_torchrl_pipelines.py test_mutation_kills_torchpf.py" ;;
-    torchpf.fit)        tests="test_fit.py" ;;
+    torchpf.models)     tests="test_filter.py test_kalman.py test_mutation_kills_torchpf.py" ;;
+    torchpf.transforms) tests="test_transforms.py test_mutation_kills_torchpf.py" ;;
+    torchpf.fit)        tests="test_fit.py test_mutation_kills_torchpf.py" ;;
     envs.grid)          tests="test_grid.py test_transforms.py" ;;
     envs.car)           tests="test_car.py test_tracks.py" ;;
     envs.tracks)        tests="test_tracks.py test_car.py" ;;

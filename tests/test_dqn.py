@@ -13,7 +13,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import DEVICES
 from tensordict import TensorDict
+from torch.nn import functional as F
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from trainers import dqn, experiments, plots
@@ -295,9 +297,62 @@ def test_car_runs(tmp_path, filt, extra):
     assert config["env"]["track"] == extra[1] if extra[0] == "--track" else config["env"]["car_filter"] == "pose"
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
-def test_cuda_run_resumes(tmp_path):
-    out = tmp_path / "cuda"
-    dqn.main([*TINY, "--filter", "pf", "--total-frames", "256", "--device", "cuda", "--out", str(out)])
-    metrics = dqn.main(["--resume", str(out), "--total-frames", "512", "--quiet"])
-    assert metrics["frames"] == 512 and load_tensors(out / "checkpoint.pt")["config"]["device"] == "cuda"
+@pytest.mark.parametrize("device", DEVICES)
+def test_run_resumes_on_the_device_it_names(tmp_path, device):
+    out = tmp_path / device
+    dqn.main([*TINY, "--filter", "pf", "--total-frames", "128", "--checkpoint-every", "128", "--device", device,
+              "--out", str(out)])
+    metrics = dqn.main(["--resume", str(out), "--total-frames", "256", "--quiet"])
+    assert metrics["frames"] == 256 and load_tensors(out / "checkpoint.pt")["config"]["device"] == device
+    assert all(t.device.type == device for t in load_tensors(out / "policy.pt").values())
+
+
+def test_discount_and_learning_rate_reach_the_update(tmp_path, monkeypatch):
+    """--gamma and --lr (not the config's 0.99 and 0.001) are what the loss and the optimiser use: the first
+    gradient step against the double-DQN target and Adam's first step, computed by hand."""
+    gamma, lr = 0.5, 0.05
+    seen = {}
+
+    def q_values(x):
+        with torch.no_grad():
+            return seen["mlp"](x)
+
+    class SpyLoss(dqn.DQNLoss):
+        def forward(self, tensordict):
+            if "by_hand" not in seen:  # before the first step the target network equals the online one
+                nxt = tensordict["next"]
+                q_taken = (q_values(tensordict["agent_input"]) * tensordict["action"]).sum(-1)
+                best_next = q_values(nxt["agent_input"]).amax(-1)
+                live = (~nxt["terminated"]).squeeze(-1).float()
+                seen["by_hand"] = {g: F.smooth_l1_loss(q_taken, nxt["reward"].squeeze(-1) + g * live * best_next)
+                                   for g in (gamma, 0.99)}
+            out = super().forward(tensordict)
+            seen.setdefault("loss", out["loss"].detach())
+            return out
+
+    class SpyAdam(torch.optim.Adam):
+        def step(self, closure=None):
+            params = [p for group in self.param_groups for p in group["params"] if p.grad is not None]
+            before = [(p.detach().clone(), p.grad.detach().clone()) for p in params]
+            out = super().step(closure)
+            seen.setdefault("adam", [(p0, g, p.detach().clone()) for (p0, g), p in zip(before, params)])
+            return out
+
+    real_make_actor = dqn.make_actor
+
+    def make_actor(args, env):
+        actor = real_make_actor(args, env)
+        seen.setdefault("mlp", next(m for m in actor.modules() if isinstance(m, dqn.MLP)))
+        return actor
+
+    monkeypatch.setattr(dqn, "DQNLoss", SpyLoss)
+    monkeypatch.setattr(dqn, "make_actor", make_actor)
+    monkeypatch.setattr(torch.optim, "Adam", SpyAdam)
+    dqn.main([*TINY, "--filter", "none", "--total-frames", "128", "--gamma", str(gamma), "--lr", str(lr),
+              "--out", str(tmp_path / "run")])
+    torch.testing.assert_close(seen["loss"], seen["by_hand"][gamma], rtol=1e-5, atol=1e-7)
+    assert abs(float(seen["by_hand"][0.99] - seen["by_hand"][gamma])) > 0.1 * float(seen["loss"])  # gamma mattered
+    # Adam's first step, bias-corrected m / (sqrt(v) + eps), is lr g / (|g| + eps): each weight moves by ~lr
+    for p0, g, p1 in seen["adam"]:
+        torch.testing.assert_close(p1, p0 - lr * g / (g.abs() + 1e-8), rtol=1e-5, atol=1e-6)
+    assert sum(int(((p1 - p0).abs() > 0.5 * lr).sum()) for p0, _, p1 in seen["adam"]) > 0

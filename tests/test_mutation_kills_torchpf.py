@@ -10,9 +10,11 @@ import re
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torch import nn
 
-from torchpf import KalmanFilter
+from torchpf import KalmanFilter, KalmanFilterTransform, ParticleFilterTransform
+from torchpf.fit import OnlineNoiseFit
 from torchpf.kalman import check_model
 from torchpf.models import (
     AdditiveGaussianDynamics,
@@ -786,3 +788,753 @@ def test_run_filters_a_sequence_with_controls():
     assert torch.equal(est, torch.stack(want)) and torch.equal(final.log_evidence, state.log_evidence)
     est2, _ = pf.run(zs.reshape(4, 3, 1, 2), batch_shape=(3, 1), generator=gen(53))
     assert est2.shape == (4, 3, 1, 2)
+
+
+# ---- fitting the noise ----------------------------------------------------------------------------
+def fit_data(steps=4):
+    """A short 1-row, 2-D track and its readings, with non-zero controls (float64)."""
+    g = torch.Generator().manual_seed(3)
+    obs = torch.randn(steps, 1, 2, generator=g, dtype=F64)
+    controls = 0.3 * torch.randn(steps, 1, 2, generator=g, dtype=F64)
+    return obs, controls
+
+
+def test_fit_noise_ascends_the_stop_gradient_evidence_with_adam():
+    """Each iteration's history entry is the stop-gradient filter's mean log-evidence per step (same scheme, N,
+    controls and generator); Adam's first step moves the log-sigma by exactly lr uphill, the second as Adam
+    does with the stop-gradient estimator's gradient."""
+    from torchpf import ParticleFilter, fit_noise
+
+    obs, controls = fit_data()
+    model = walk_model(learnable=True)
+    history = fit_noise(model, obs, controls, num_particles=16, iterations=2, lr=0.1, resampling="multinomial",
+                        generator=torch.Generator().manual_seed(5))
+    twin = walk_model(learnable=True)
+    pf = ParticleFilter(twin, num_particles=16, resampling="multinomial", gradient="stop_gradient")
+    opt = torch.optim.Adam(twin.parameters(), lr=0.1)
+    g = torch.Generator().manual_seed(5)
+    expected, first_log = [], None
+    for _ in range(2):
+        opt.zero_grad()
+        _, state = pf.run(obs, controls, generator=g)
+        objective = state.log_evidence.mean() / 4
+        (-objective).backward()
+        if first_log is None:
+            uphill = -twin.observation.scale.log.grad.sign()  # the gradient of the evidence
+        opt.step()
+        if first_log is None:
+            first_log = twin.observation.scale.log.detach().clone()
+        expected.append(objective.item())
+    assert history == expected
+    assert pf.num_particles == 16 and (state.log_weights != -math.log(16)).any()
+    torch.testing.assert_close(first_log, torch.tensor(math.log(0.3), dtype=F64) + 0.1 * uphill,
+                               rtol=0, atol=1e-9)
+    torch.testing.assert_close(model.observation.scale.log, twin.observation.scale.log, rtol=0, atol=0)
+
+
+def test_fit_noise_gradient_is_the_stop_gradient_one():
+    """With resampling on every step, the detached-weights gradient (gradient=None) differs from the
+    stop-gradient one: the second iterate tells them apart."""
+    from torchpf import ParticleFilter, fit_noise
+
+    obs, controls = fit_data(6)
+    model = walk_model(learnable=True)
+    fit_noise(model, obs, controls, num_particles=8, iterations=3, lr=0.1, generator=torch.Generator().manual_seed(2))
+    twin = walk_model(learnable=True)
+    pf = ParticleFilter(twin, num_particles=8, gradient=None)
+    opt = torch.optim.Adam(twin.parameters(), lr=0.1)
+    g = torch.Generator().manual_seed(2)
+    for _ in range(3):
+        opt.zero_grad()
+        (-pf.run(obs, controls, generator=g)[1].log_evidence.mean() / 6).backward()
+        opt.step()
+    assert not torch.allclose(model.observation.scale.log, twin.observation.scale.log, rtol=0, atol=1e-9)
+
+
+def test_fit_noise_defaults_and_silence(capsys):
+    from torchpf import fit_noise
+
+    obs, _ = fit_data(2)
+    model = walk_model(learnable=True)
+    history = fit_noise(model, obs[:, 0], generator=torch.Generator().manual_seed(0))  # [T, Z]: no batch
+    assert len(history) == 200 and capsys.readouterr().out == ""
+    twin = walk_model(learnable=True)
+    assert fit_noise(twin, obs[:, 0], num_particles=256, iterations=200, lr=0.05, resampling="systematic",
+                     generator=torch.Generator().manual_seed(0), verbose=False) == history
+    assert len(fit_noise(walk_model(learnable=True), obs, iterations=1)) == 1
+
+
+@pytest.mark.parametrize("iterations, printed", [(12, range(12)), (20, [*range(0, 20, 2), 19])])
+def test_fit_noise_verbose_prints_a_tenth_of_the_iterations_and_the_last(capsys, iterations, printed):
+    from torchpf import fit_noise
+
+    obs, _ = fit_data(2)
+    history = fit_noise(walk_model(learnable=True), obs, num_particles=4, iterations=iterations, verbose=True,
+                        generator=torch.Generator().manual_seed(0))
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == [f"fit {it + 1}/{iterations}: log-evidence per step {history[it]:.4f}" for it in printed]
+
+
+def test_fit_noise_errors_name_the_problem():
+    from torchpf import fit_noise
+
+    obs, _ = fit_data(2)
+    with pytest.raises(ValueError, match="^model has no learnable parameter: build its noise scales with "
+                                         "learnable=True$"):
+        fit_noise(walk_model(), obs)
+
+    class Huge(nn.Module):
+        """A learnable sensor whose log-likelihood is a huge finite number: the evidence overflows to inf."""
+
+        def __init__(self):
+            super().__init__()
+            self.p = nn.Parameter(torch.zeros((), dtype=F64))
+
+        def log_likelihood(self, observation, particles):
+            return torch.full(particles.shape[:-1], 1e308, dtype=F64) + self.p
+
+    model = StateSpaceModel(walk_model().prior, walk_model().dynamics, Huge())
+    with pytest.raises(ValueError, match=re.escape("log-evidence became inf at iteration 0: the data are impossible "
+                                                   "under the current parameters (check units and the prior)")):
+        fit_noise(model, obs, num_particles=4)
+
+
+# ---- resampling: batch shapes, float32 weights, extreme draws ------------------------------------------
+@pytest.mark.parametrize("scheme", ["systematic", "stratified", "multinomial", "residual"])
+def test_a_batch_of_any_shape_resamples_each_row_as_the_flat_batch(scheme):
+    """[2, 3, 4] weights with a row of no weight: each row resampled as in the flat [6, 4] batch (that row
+    uniformly); the same for normalising log-weights with a row of all -inf."""
+    from torchpf import resampling
+
+    w = torch.tensor([[2.0, 0.0, 1.0, 1.0], [0.5, 3.0, 0.0, 1.0], [1.0, 1.0, 5.0, 0.0]], dtype=F64).repeat(2, 1)
+    w[4] = 0.0
+    f = resampling.get_from_weights(scheme)
+    assert torch.equal(f(w.reshape(2, 3, 4), gen(40)), f(w, gen(40)).reshape(2, 3, 4))
+    assert f(w, gen(40))[4].tolist() == f(torch.ones(1, 4, dtype=F64), gen(40)).tolist()[0] or scheme == "multinomial"
+    lw = w.log()
+    want = resampling.normalise(lw)
+    torch.testing.assert_close(want[4], torch.full((4,), -math.log(4.0), dtype=F64), rtol=0, atol=1e-7)
+    torch.testing.assert_close(resampling.normalise(lw.reshape(2, 3, 4)), want.reshape(2, 3, 4), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("scheme", ["systematic", "stratified"])
+def test_float32_weights_resample_as_their_exact_float64_values(scheme):
+    """The CDF is summed in float64: 10^4 float32 weights a row give the counts of the same weights in float64
+    (a float32 running sum drifts by ~1e-3 of a particle and moves some counts)."""
+    from torchpf import resampling
+
+    w = torch.rand(4, 10_000, generator=gen(41))
+    f = resampling.get_from_weights(scheme)
+    assert torch.equal(f(w, gen(42)), f(w.double(), gen(42)))
+
+
+@pytest.mark.parametrize("u, want", [(0.0, [1, 1, 2]), (1.0 - 2.0**-53, [1, 2, 2])])
+def test_zero_weight_particles_get_no_copy_at_the_extreme_draws(monkeypatch, u, want):
+    """Weights (0, 1, 1), points (i + u) / 3: at either end of the uniform draw's range [0, 1) the zero-weight
+    particle gets no copy (u = 0: points 0, 1/3, 2/3; u -> 1: points just below 1/3, 2/3, 1)."""
+    from torchpf import resampling
+
+    monkeypatch.setattr(resampling, "_uniform", lambda shape, device, generator: torch.full(shape, u, dtype=F64))
+    w = torch.tensor([[0.0, 1.0, 1.0]], dtype=F64)
+    assert resampling.systematic_from_weights(w).tolist() == [want]
+    assert resampling.stratified_from_weights(w).tolist() == [want]
+
+
+# ---- the Kalman filter: a model missing its pieces, a prior that reads the reading, dtypes ---------------
+def test_check_model_names_every_piece_of_a_model_that_has_none():
+    msg = ("the Kalman filter cannot run Module: it lacks prior.moments(), dynamics.jacobian(), dynamics.covariance(), "
+           "observation.jacobian(), observation.covariance() (a Gaussian prior")
+    with pytest.raises(ValueError, match=re.escape(msg)):
+        check_model(nn.Module())
+
+
+def test_kalman_init_hands_the_first_reading_to_the_prior():
+    """A prior that centres on the first reading (as the car's does) gets it from init(observation=z)."""
+    class AtReading(GaussianPrior):
+        def moments(self, batch_shape, observation=None):
+            mean, cov = super().moments(batch_shape)
+            return (mean if observation is None else observation[..., :2].clone()), cov
+
+    model = linear_model()
+    model.prior = in_float64(lambda: AtReading(torch.tensor(PRIOR_MEAN), torch.tensor(PRIOR_SIGMA)))
+    z = torch.tensor([[0.3, 0.5, -0.2]], dtype=F64)
+    m, p, ll = hand_update(z[0, :2], diag(PRIOR_SIGMA), z[0])
+    state = KalmanFilter(model).init((1,), observation=z)
+    torch.testing.assert_close(state.mean[0], m, rtol=0, atol=1e-12)
+    torch.testing.assert_close(state.log_evidence[0], ll, rtol=0, atol=1e-12)
+
+
+def test_kalman_reads_a_float32_reading_in_its_own_dtype():
+    """A float32 reading of a float64 filter is used as the float64 value it is: bit for bit the same result."""
+    kf = KalmanFilter(linear_model())
+    z = torch.tensor([[0.3, 0.5, -0.2], [1.0, -0.7, 0.1]])
+    state = kf.init((2,))
+    single, double = kf.update(state, z), kf.update(state, z.double())
+    for a, b in zip(single, double):
+        assert a.dtype == b.dtype and torch.equal(a, b)
+
+
+def test_kalman_mismatch_message_names_a_two_dim_batch():
+    kf = KalmanFilter(linear_model())
+    with pytest.raises(ValueError, match=re.escape("observation shape (2, 4, 3) does not match the filter's batch "
+                                                   "shape (2, 3)")):
+        kf.update(kf.init((2, 3)), torch.zeros(2, 4, 3, dtype=F64))
+
+
+# ---- the particle filter: reset without a reading, bad controls of every shape, soft alpha = 1, chunks -------
+def test_reset_without_a_reading_draws_the_fresh_rows_from_the_prior():
+    from torchpf import ParticleFilter
+
+    pf = ParticleFilter(walk_model(), 8)
+    state = pf.step(pf.init((3,), generator=gen(60)), torch.ones(3, 2, dtype=F64), generator=gen(61))
+    fresh = pf.reset(state, torch.tensor([False, True, False]), generator=gen(62))
+    want = pf.init((1,), generator=gen(62))
+    for got, old, new in zip(fresh, state, want):
+        assert torch.equal(got[1], new[0]) and torch.equal(got[[0, 2]], old[[0, 2]])
+
+
+def walk_filter(batch, **kwargs):
+    from torchpf import ParticleFilter
+
+    pf = ParticleFilter(walk_model(), 8, ess_threshold=0.0, **kwargs)
+    return pf, pf.init(batch, observation=torch.zeros(*batch, 2, dtype=F64), generator=gen(63))
+
+
+@pytest.mark.parametrize("batch, control, failed", [
+    ((2, 3), "per_row", [[False, False, False], [False, False, True]]),   # [2, 3, C]: one row's control
+    ((2, 3), "per_env", [[True, True, True], [False, False, False]]),     # [2, C] for 2 envs of 3 filters
+    ((3,), "shared_nan", [True, True, True]),                             # one [C] control for every row
+    ((2,), "shared_nan", [True, True]),                                   # ... also when C happens to equal B
+    ((3,), "broadcast", [True, True, True]),                              # a [1, C] control of no finite entry
+])
+def test_a_bad_control_fails_exactly_the_rows_it_reaches(batch, control, failed):
+    """A NaN control fails the rows that read it: they keep their cloud and evidence and count a collapse."""
+    pf, state = walk_filter(batch)
+    u = {"per_row": torch.zeros(2, 3, 2, dtype=F64), "per_env": torch.zeros(2, 2, dtype=F64),
+         "shared_nan": torch.tensor([math.nan, 0.1], dtype=F64),
+         "broadcast": torch.tensor([[math.inf, math.nan]], dtype=F64)}[control]
+    if control == "per_row":
+        u[1, 2, 0] = math.nan
+    elif control == "per_env":
+        u[0, 1] = math.inf
+    if control == "per_env":  # the model adds u to every filter of the env
+        pf.model.dynamics.f = lambda s, c: s + c[:, None, None, :]
+    after = pf.step(state, torch.zeros(*batch, 2, dtype=F64), u, generator=gen(64))
+    failed = torch.tensor(failed)
+    assert torch.equal(after.collapses, failed.long())
+    assert torch.equal(after.particles[failed], state.particles[failed])
+    assert torch.equal(after.log_evidence[failed], state.log_evidence[failed])
+    assert not torch.equal(after.particles[~failed], state.particles[~failed]) or not (~failed).any()
+
+
+def test_a_nan_scalar_control_fails_every_row():
+    from torchpf import ParticleFilter
+
+    model = in_float64(lambda: StateSpaceModel(GaussianPrior(torch.zeros(2), 0.5),
+                                               AdditiveGaussianDynamics(lambda s, u: s + u, 2, 0.2),
+                                               LinearGaussianObservation(2, 0.3)))
+    pf = ParticleFilter(model, 8)
+    state = pf.init((2,), generator=gen(65))
+    after = pf.step(state, torch.zeros(2, 2, dtype=F64), torch.tensor(math.nan, dtype=F64), generator=gen(66))
+    assert after.collapses.tolist() == [1, 1] and torch.equal(after.particles, state.particles)
+    ok = pf.step(state, torch.zeros(2, 2, dtype=F64), torch.tensor(0.5, dtype=F64), generator=gen(66))
+    assert ok.collapses.tolist() == [0, 0]
+
+
+def test_update_weights_a_state_of_any_weights():
+    """update() of non-uniform weights: lw + log p(z | s), normalised (not the likelihoods alone)."""
+    pf, state = walk_filter((2,))
+    z = torch.tensor([[0.3, -0.1], [0.0, 0.2]], dtype=F64)
+    after = pf.update(state, z)
+    joint = state.log_weights + pf.model.log_likelihood(z, state.particles)
+    torch.testing.assert_close(after.log_weights, joint - joint.logsumexp(-1, keepdim=True), rtol=0, atol=1e-12)
+    torch.testing.assert_close(after.log_evidence, state.log_evidence + joint.logsumexp(-1), rtol=0, atol=1e-12)
+
+
+def test_maybe_resample_draws_from_the_generator_given():
+    from torchpf import ParticleFilter
+
+    pf = ParticleFilter(walk_model(), 16, ess_threshold=1.0)
+    state = pf.init((2,), observation=torch.tensor([[0.4, 0.0], [0.0, -0.4]], dtype=F64), generator=gen(67))
+    torch.manual_seed(1)
+    a = pf.maybe_resample(state, gen(68))
+    torch.manual_seed(2)
+    b = pf.maybe_resample(state, gen(68))
+    assert torch.equal(a.particles, b.particles) and not torch.equal(a.particles, state.particles)
+
+
+def test_soft_resampling_with_alpha_one_draws_from_the_weights_and_is_uniform_after():
+    """alpha = 1: q = w, so the draws follow the weights (all on the one particle holding the weight) and the
+    reweighting w / q leaves uniform weights."""
+    from torchpf import FilterState, ParticleFilter
+
+    pf = ParticleFilter(walk_model(), 4, ess_threshold=1.0, gradient="soft", soft_alpha=1.0)
+    particles = torch.arange(8, dtype=F64).reshape(1, 4, 2)
+    lw = torch.tensor([[-1e-9, -40.0, -40.0, -40.0]], dtype=F64)
+    state = FilterState(particles, lw, torch.zeros(1, dtype=F64), torch.zeros(1, dtype=torch.long))
+    after = pf.maybe_resample(state, gen(69))
+    assert torch.equal(after.particles, particles[:, :1].expand(1, 4, 2))
+    torch.testing.assert_close(after.log_weights, torch.full((1, 4), -math.log(4), dtype=F64), rtol=0, atol=1e-12)
+
+
+def test_soft_resampling_of_a_two_dim_batch_equals_the_flat_batch():
+    from torchpf import ParticleFilter
+
+    pf = ParticleFilter(walk_model(), 8, ess_threshold=1.0, gradient="soft", soft_alpha=0.5)
+    z = torch.randn(6, 2, generator=gen(70), dtype=F64)
+    flat = pf.init((6,), observation=z, generator=gen(71))
+    grid = type(flat)(*(t.reshape(2, 3, *t.shape[1:]) for t in flat))
+    a, b = pf.maybe_resample(flat, gen(72)), pf.maybe_resample(grid, gen(72))
+    for x, y in zip(a, b):
+        assert torch.equal(x, y.reshape(x.shape))
+
+
+class _Duck:
+    """A model by its methods alone: no ``batch_shape`` attribute, not an ``nn.Module``."""
+
+    def __init__(self):
+        self.inner = walk_model()
+
+    def sample_prior(self, *args, **kwargs):
+        return self.inner.sample_prior(*args, **kwargs)
+
+    def propagate(self, *args, **kwargs):
+        return self.inner.propagate(*args, **kwargs)
+
+    def log_likelihood(self, *args):
+        return self.inner.log_likelihood(*args)
+
+    def estimate(self, *args):
+        return self.inner.estimate(*args)
+
+
+@pytest.mark.parametrize("case", ["per_filter_gain", "no_batch_shape", "two_dim_env_batch"])
+def test_chunked_steps_equal_one_chunk_for_every_model_and_batch(monkeypatch, case):
+    """Chunks are cut along the env rows only: a model whose filters per env differ (a sensor gain per filter,
+    batch_shape (3,)), a model with no batch_shape, and a 2-D env batch all step as in one chunk."""
+    import torchpf.filter as filter_module
+    from torchpf import ParticleFilter
+
+    n = 4
+    if case == "per_filter_gain":
+        gain = torch.tensor([1.0, 2.0, 3.0], dtype=F64)[:, None, None]
+        base = walk_model()
+        model = StateSpaceModel(base.prior, base.dynamics, in_float64(lambda: GaussianObservation(
+            lambda s: s * gain, 2, 0.3)), batch_shape=(3,))
+        batch = (20, 3)
+    else:
+        model, batch = (_Duck(), (40,)) if case == "no_batch_shape" else (walk_model(), (4, 10))
+    pf = ParticleFilter(model, n)
+    z = torch.randn(3, *batch, 2, generator=gen(73), dtype=F64)
+
+    def run(chunk_particles):
+        monkeypatch.setattr(filter_module, "CHUNK_PARTICLES", chunk_particles)
+        g = gen(74)
+        state = pf.init(batch, observation=z[0], generator=g)
+        for t in (1, 2):
+            state = pf.step(state, z[t], generator=g)
+        return state
+
+    one, chunked = run(10**9), run(16 * n * (3 if case == "per_filter_gain" else 1))
+    for a, b in zip(one, chunked):
+        assert torch.equal(a, b)
+
+
+# ---- the models: stub messages, an unbatched reading, a batched radar Jacobian -----------------------------
+def test_the_jacobian_stubs_say_what_the_kalman_filter_needs():
+    dyn = AdditiveGaussianDynamics(lambda s, u: s, 2, 0.1)
+    with pytest.raises(NotImplementedError, match=re.escape(
+            "AdditiveGaussianDynamics has no Jacobian: the Kalman filter needs LinearGaussianDynamics or a dynamics "
+            "class that implements jacobian(mean, control) -> [*B, D, D]")):
+        dyn.jacobian(torch.zeros(2), None)
+    with pytest.raises(NotImplementedError, match=re.escape(
+            "GaussianObservation has no Jacobian: the (extended) Kalman filter needs jacobian(states) -> [*B, Z, D]")):
+        GaussianObservation(lambda s: s, 2, 0.1).jacobian(torch.zeros(2))
+
+
+def test_a_reading_with_no_batch_dims_is_weighted():
+    obs = in_float64(lambda: GaussianObservation(lambda s: 2.0 * s, 2, torch.tensor([0.5, 0.25])))
+    z, particles = torch.tensor([1.0, -1.0], dtype=F64), torch.tensor([[0.5, -0.5], [0.0, 0.0]], dtype=F64)
+    want = [-2 * math.log(2 * math.pi) / 2 - math.log(0.125),
+            -0.5 * (4.0 + 16.0) - math.log(2 * math.pi) - math.log(0.125)]
+    torch.testing.assert_close(obs.log_likelihood(z, particles), torch.tensor(want, dtype=F64), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match=re.escape("observation must have last dim 2, got shape (3,)")):
+        obs.log_likelihood(torch.zeros(3, dtype=F64), particles)
+
+
+def test_range_bearing_jacobian_of_a_two_dim_batch_of_four_dim_states():
+    obs = in_float64(lambda: RangeBearingObservation(0.1, 0.1, site=(1.0, -1.0)))
+    states = torch.randn(2, 3, 4, generator=gen(75), dtype=F64)
+    jac = obs.jacobian(states)
+    assert jac.shape == (2, 3, 2, 4) and torch.equal(jac[..., 2:], torch.zeros(2, 3, 2, 2, dtype=F64))
+    torch.testing.assert_close(jac, obs.jacobian(states.reshape(6, 4)).reshape(2, 3, 2, 4), rtol=0, atol=0)
+
+
+def test_particle_filter_init_hands_the_first_reading_to_the_prior():
+    from torchpf import ParticleFilter
+
+    class AtReading(GaussianPrior):
+        def sample(self, shape, generator=None, observation=None):
+            x = super().sample(shape, generator)
+            return x if observation is None else x + observation[..., None, :]
+
+    model = walk_model()
+    model.prior = in_float64(lambda: AtReading(torch.zeros(2), 0.5))
+    z = torch.tensor([[5.0, -5.0]], dtype=F64)
+    state = ParticleFilter(model, 8).init((1,), observation=z, generator=gen(76))
+    torch.testing.assert_close(state.particles, model.prior.sample((1, 8), gen(76)) + z[:, None], rtol=0, atol=0)
+
+
+def a_state(lw):
+    from torchpf import FilterState
+
+    lw = torch.tensor(lw, dtype=F64)
+    particles = torch.randn(*lw.shape, 2, generator=gen(77), dtype=F64)
+    return FilterState(particles, lw, torch.zeros(lw.shape[:-1], dtype=F64), torch.zeros(lw.shape[:-1],
+                                                                                        dtype=torch.long))
+
+
+def test_a_row_exactly_at_the_ess_threshold_is_kept_and_its_weights_carried_into_the_step():
+    """ESS = 2 = 0.5 N exactly (weights 1/2, 1/2, 0, 0): not below the threshold, so not resampled; the step then
+    weights the kept, non-uniform weights by the likelihood."""
+    from torchpf import ParticleFilter
+
+    pf = ParticleFilter(walk_model(), 4, ess_threshold=0.5)
+    state = a_state([[-math.log(2), -math.log(2), -math.inf, -math.inf], [-0.1, -1.0, -2.0, -3.0]])
+    assert pf.ess(state)[0].item() == 2.0
+    kept = pf.maybe_resample(state, gen(78))
+    assert kept is state
+    z = torch.tensor([[0.1, 0.2], [-0.3, 0.0]], dtype=F64)
+    after = pf.step(state, z, generator=gen(79))
+    x = pf.model.propagate(state.particles, None, gen(79))
+    joint = state.log_weights + pf.model.log_likelihood(z, x)
+    torch.testing.assert_close(after.log_weights, joint - joint.logsumexp(-1, keepdim=True), rtol=0, atol=1e-12)
+
+
+def test_the_collapse_floor_holds_after_every_row_was_resampled():
+    """Every row resampled (the likelihood-only path): a reading whose best particle's log-likelihood is 0.01 below
+    the floor collapses the row; 0.01 above, it does not."""
+    from torchpf import ParticleFilter
+
+    model = walk_model()
+    z0, z1 = torch.tensor([[0.2, 0.1]], dtype=F64), torch.tensor([[2.0, -2.0]], dtype=F64)
+
+    def step(floor):
+        pf = ParticleFilter(model, 16, ess_threshold=1.0, collapse_log_likelihood=floor)
+        state = pf.init((1,), observation=z0, generator=gen(80))
+        assert pf.ess(state).item() < 16
+        return pf.step(state, z1, generator=gen(81))
+
+    best = model.log_likelihood(z1, step(-math.inf).particles).max().item()
+    assert step(best + 0.01).collapses.tolist() == [1]
+    assert step(best - 0.01).collapses.tolist() == [0]
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_a_nan_or_inf_likelihood_makes_that_particle_impossible_not_the_row(bad):
+    from torchpf import ParticleFilter
+
+    class OneBad(LinearGaussianObservation):
+        def log_likelihood(self, observation, particles):
+            ll = super().log_likelihood(observation, particles).clone()
+            ll[..., 0] = bad
+            return ll
+
+    base = walk_model()
+    model = StateSpaceModel(base.prior, base.dynamics, in_float64(lambda: OneBad(2, 0.3)))
+    pf = ParticleFilter(model, 4, ess_threshold=0.0)
+    state = a_state([[-math.log(4)] * 4])
+    z = torch.tensor([[0.1, 0.0]], dtype=F64)
+    after = pf.update(state, z)
+    ll = base.log_likelihood(z, state.particles)[0, 1:] - math.log(4)
+    assert after.collapses.tolist() == [0] and after.log_weights[0, 0].item() == -math.inf
+    torch.testing.assert_close(after.log_weights[0, 1:], ll - ll.logsumexp(-1), rtol=0, atol=1e-12)
+    torch.testing.assert_close(after.log_evidence[0], ll.logsumexp(-1), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("rows_per_chunk", [16, 32])
+def test_chunks_of_any_multiple_of_16_rows_draw_the_noise_of_one_draw(monkeypatch, rows_per_chunk):
+    """5 particles of 2 dims (10 numbers a row, not a multiple of 16), 40 rows in chunks, with a control shared by
+    every row (not chunked with the rows): bit for bit the state of one chunk."""
+    import torchpf.filter as filter_module
+    from torchpf import ParticleFilter
+
+    pf = ParticleFilter(walk_model(), 5)
+    z = torch.randn(3, 40, 2, generator=gen(82), dtype=F64)
+    u = torch.tensor([0.1, -0.2], dtype=F64)
+
+    def run(chunk_particles, control):
+        monkeypatch.setattr(filter_module, "CHUNK_PARTICLES", chunk_particles)
+        g = gen(83)
+        state = pf.init((40,), observation=z[0], generator=g)
+        for t in (1, 2):
+            state = pf.step(state, z[t], control, generator=g)
+        return state
+
+    for control in (None, u):
+        one, chunked = run(10**9, control), run(rows_per_chunk * 5, control)
+        assert all(torch.equal(a, b) for a, b in zip(one, chunked)), control
+
+
+def test_one_particle_is_accepted():
+    from torchpf import ParticleFilter
+
+    state = ParticleFilter(walk_model(), 1).init((2,), observation=torch.zeros(2, 2, dtype=F64), generator=gen(84))
+    assert state.particles.shape == (2, 1, 2) and state.log_weights.tolist() == [[0.0], [0.0]]
+
+
+def two_rows(layout_particle_last):
+    """Row 0 needs resampling (ESS ~ 1), row 1 does not (non-uniform weights, ESS 2.18 of 4)."""
+    lw = torch.log_softmax(torch.tensor([[0.0, -8.0, -8.0, -8.0], [-0.1, -1.0, -2.0, -3.0]], dtype=F64), -1)
+    state = a_state(lw.tolist())
+    if layout_particle_last:
+        state = state._replace(particles=state.particles.transpose(-1, -2).contiguous().transpose(-1, -2))
+    return state
+
+
+def test_a_row_kept_beside_a_resampled_row_carries_its_weights_into_the_step():
+    """Particles in the plain [B, N, D] layout (not particle-last): the kept row's weights still weight the
+    likelihood."""
+    from torchpf import ParticleFilter
+
+    pf = ParticleFilter(walk_model(), 4, ess_threshold=0.5)
+    state = two_rows(False)
+    z = torch.tensor([[0.1, 0.2], [-0.3, 0.0]], dtype=F64)
+    after = pf.step(state, z, generator=gen(85))
+    joint = state.log_weights[1] + pf.model.log_likelihood(z[1:], after.particles[1:])[0]
+    torch.testing.assert_close(after.log_weights[1], joint - joint.logsumexp(-1), rtol=0, atol=1e-12)
+    ll0 = pf.model.log_likelihood(z[:1], after.particles[:1])[0]
+    torch.testing.assert_close(after.log_weights[0], ll0 - ll0.logsumexp(-1), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("particle_last", [False, True])
+def test_soft_resampling_weights_stay_w_over_q_and_enter_the_step(particle_last):
+    """Soft resampling of one row of two: its new weights are w[a] / q[a] normalised (not uniform), the other row
+    is kept; the step then adds the likelihood to those weights."""
+    from torchpf import ParticleFilter
+
+    pf = ParticleFilter(walk_model(), 4, ess_threshold=0.5, gradient="soft", soft_alpha=0.5)
+    state = two_rows(particle_last)
+    resampled = pf.maybe_resample(state, gen(86))
+    assert torch.equal(resampled.log_weights[1], state.log_weights[1])
+    a = [int((state.particles[0] == p).all(-1).nonzero()) for p in resampled.particles[0]]
+    lw0 = state.log_weights[0]
+    log_q = torch.logaddexp(lw0 + math.log(0.5), torch.tensor(math.log(0.5 / 4), dtype=F64))
+    want = lw0[a] - log_q[a]
+    torch.testing.assert_close(resampled.log_weights[0], want - want.logsumexp(-1), rtol=0, atol=1e-12)
+    assert not torch.allclose(resampled.log_weights[0], torch.full((4,), -math.log(4), dtype=F64))
+    every = ParticleFilter(walk_model(), 4, ess_threshold=1.0, gradient="soft", soft_alpha=0.5)
+    z = torch.tensor([[0.1, 0.2], [-0.3, 0.0]], dtype=F64)
+    before = every.maybe_resample(state, gen(87))
+    after = every.step(state, z, generator=gen(87))
+    joint = before.log_weights + every.model.log_likelihood(z, after.particles)
+    torch.testing.assert_close(after.log_weights, joint - joint.logsumexp(-1, keepdim=True), rtol=0, atol=1e-12)
+
+
+def test_noise_is_drawn_in_the_model_dtype_and_the_particle_layout():
+    """A float64 sensor's noise is float64 noise; a 2-D particle-last cloud (no batch) gets its noise in that
+    layout, as the prior draws its cloud."""
+    from torchpf.models import particle_layout, randn_like_layout
+
+    obs = in_float64(lambda: GaussianObservation(lambda s: s, 2, 0.5))
+    states = torch.tensor([[1.0, 2.0], [3.0, 4.0]], dtype=F64)
+    torch.testing.assert_close(obs.sample(states, gen(88)), states + 0.5 * torch.randn(2, 2, generator=gen(88),
+                                                                                         dtype=F64), rtol=0, atol=0)
+    cloud = particle_layout((5, 2), torch.zeros((), dtype=F64), gen(89))
+    noise = randn_like_layout(cloud, gen(90))
+    assert noise.transpose(-1, -2).is_contiguous()
+    assert torch.equal(noise, particle_layout((5, 2), cloud, gen(90)))
+    prior = in_float64(lambda: GaussianPrior(torch.tensor([1.0, -1.0]), 0.5))
+    drawn = prior.sample((5,), gen(91))
+    assert drawn.transpose(-1, -2).is_contiguous()
+    assert torch.equal(drawn, prior.mean + 0.5 * particle_layout((5, 2), prior.mean, gen(91)))
+
+
+def test_range_bearing_learnable_flag_and_an_unbatched_reading():
+    assert list(RangeBearingObservation(0.1, 0.2).parameters()) == []
+    learnable = RangeBearingObservation(0.1, 0.2, learnable=True)
+    assert [p.shape for p in learnable.parameters()] == [torch.Size([2])]
+    obs = in_float64(lambda: RangeBearingObservation(0.5, 0.25, site=(1.0, 1.0)))
+    z = torch.tensor([2.0, 0.0], dtype=F64)
+    particles = torch.tensor([[3.0, 1.0], [1.0, 2.0]], dtype=F64)  # range 2 bearing 0; range 1 bearing pi/2
+    const = -math.log(0.125) - math.log(2 * math.pi)
+    want = [const, const - 0.5 * ((1.0 / 0.5) ** 2 + (math.pi / 2 / 0.25) ** 2)]
+    torch.testing.assert_close(obs.log_likelihood(z, particles), torch.tensor(want, dtype=F64), rtol=0, atol=1e-12)
+
+
+def test_pieces_are_built_in_the_default_dtype_and_read_the_observation_key():
+    """Matrices and sites given as float64 tensors are stored in the default dtype (float32 here), so a float32
+    cloud runs through them; a model reads ``"observation"`` unless told otherwise."""
+    from tensordict import TensorDict
+
+    h = torch.tensor([[1.0, 0.0], [1.0, 1.0]], dtype=F64)
+    lin = LinearGaussianObservation(2, 0.1, matrix=h)
+    radar = RangeBearingObservation(0.1, 0.1, site=torch.tensor([1.0, 1.0], dtype=F64))
+    assert lin.matrix.dtype == torch.float32 and radar.site.dtype == torch.float32
+    cloud = torch.zeros(3, 2)
+    assert lin.log_likelihood(torch.zeros(2), cloud).dtype == torch.float32
+    model = StateSpaceModel(GaussianPrior(torch.zeros(2), 1.0), LinearGaussianDynamics(2, 0.1), lin)
+    td = TensorDict({"observation": torch.ones(4, 2), "radar": torch.zeros(4, 2)}, batch_size=[4])
+    assert model.observation_key == "observation" and torch.equal(model.measurement(td), torch.ones(4, 2))
+
+
+def test_scales_are_fixed_unless_learnable_and_named_in_their_errors():
+    pieces = {"dynamics": lambda **k: AdditiveGaussianDynamics(lambda s, u: s, 1, 0.1, **k),
+              "linear dynamics": lambda **k: LinearGaussianDynamics(1, 0.1, **k),
+              "sensor": lambda **k: GaussianObservation(lambda s: s, 1, 0.1, **k)}
+    for name, build in pieces.items():
+        assert list(build().parameters()) == [], name
+        assert len(list(build(learnable=True).parameters())) == 1, name
+    with pytest.raises(ValueError, match=re.escape("observation sigma must be finite and > 0, got -1.0")):
+        GaussianObservation(lambda s: s, 1, -1.0)
+    a, b = torch.tensor([[0.5]], dtype=F64), torch.tensor([[2.0, 1.0]], dtype=F64)
+    dyn = LinearGaussianDynamics(1, torch.tensor(0.1, dtype=F64), transition=a, control_matrix=b)
+    assert (dyn.transition.dtype, dyn.control_matrix.dtype, dyn.scale.log.dtype) == (torch.float32,) * 3
+    out = dyn.sample(torch.ones(2, 1), torch.ones(2), gen(92))
+    assert out.dtype == torch.float32 and out.shape == (2, 1)
+
+
+def test_the_prior_is_built_in_the_default_dtype_learnable_on_request_and_named_in_its_error():
+    from torchpf.models import particle_layout
+
+    prior = GaussianPrior(torch.zeros(2, dtype=F64), 0.5)
+    assert prior.mean.dtype == torch.float32 and list(prior.parameters()) == []
+    assert len(list(GaussianPrior(torch.zeros(2), 0.5, learnable=True).parameters())) == 1
+    with pytest.raises(ValueError, match=re.escape("prior sigma must be finite and > 0, got 0.0")):
+        GaussianPrior(torch.zeros(2), 0.0)
+    empty = particle_layout((3, 4, 2), torch.zeros((), dtype=F64), noise=False)
+    assert empty.dtype == F64 and empty.shape == (3, 4, 2) and empty.transpose(-1, -2).is_contiguous()
+
+
+# ---- the transforms: partial-reset rows, saved state, messages, repr --------------------------------------
+# A 2-D state seen through the identity with sigma 0.3, prior N([1, -1], 0.5^2 I): a Kalman filter's first
+# update is then, per coordinate, m = m0 + g (z - m0), var = P R / (P + R) with g = P / (P + R).
+P0, R0 = 0.25, 0.09
+M0 = torch.tensor([1.0, -1.0])
+
+
+def transform_model(batch_shape=(), learnable=False) -> StateSpaceModel:
+    return StateSpaceModel(GaussianPrior(M0.tolist(), 0.5), LinearGaussianDynamics(2, 0.1),
+                           LinearGaussianObservation(2, 0.3, learnable=learnable), batch_shape=batch_shape)
+
+
+def mask_reset(transform, mask, observation):
+    """The transform's reset hook as TorchRL's ``maybe_reset`` calls it: the ``_reset`` mask without the state."""
+    batch = observation.shape[:1]
+    return transform._reset(TensorDict({"_reset": mask.reshape(-1, 1)}, batch_size=batch),
+                            TensorDict({"observation": observation}, batch_size=batch))
+
+
+def test_a_mask_only_partial_reset_of_several_filters_per_env_takes_each_env_own_readings():
+    z = torch.randn(4, 3, 2, generator=gen(80))  # 4 envs x 3 filters each
+    mask = torch.tensor([False, True, False, True])  # 2 reset envs: neither 1 nor the 3 filters per env
+    out = mask_reset(KalmanFilterTransform(transform_model((3,))), mask, z)
+    g = P0 / (P0 + R0)
+    torch.testing.assert_close(out["kf", "_mean"][mask], M0 + g * (z[mask] - M0), rtol=0, atol=1e-6)
+    torch.testing.assert_close(out["kf", "_cov"][mask], torch.eye(2).expand(2, 3, 2, 2) * P0 * R0 / (P0 + R0),
+                               rtol=0, atol=1e-7)
+    evidence = torch.distributions.Normal(M0, math.sqrt(P0 + R0)).log_prob(z[mask]).sum(-1)
+    torch.testing.assert_close(out["kf", "log_evidence"][mask], evidence, rtol=0, atol=1e-5)
+    torch.testing.assert_close(out["observation"][mask], out["kf", "_mean"][mask], rtol=0, atol=0)
+    assert torch.equal(out["measurement"], z)
+    for key in (("kf", "_mean"), ("kf", "_cov"), ("kf", "log_evidence"), "observation"):
+        assert not out[key][~mask].any(), key  # the zero placeholders TorchRL's merge replaces
+
+
+def test_a_mask_only_partial_reset_writes_the_estimate_in_the_reading_dtype():
+    z = torch.tensor([[0.4, -0.2], [9.0, 9.0], [1.0, 2.0]], dtype=F64)  # a float64 reading, a float32 model
+    mask = torch.tensor([True, False, True])
+    out = mask_reset(KalmanFilterTransform(transform_model()), mask, z)
+    assert out["observation"].dtype == F64 and out["measurement"].dtype == F64
+    g = P0 / (P0 + R0)
+    torch.testing.assert_close(out["observation"][mask], (M0 + g * (z[mask].float() - M0)).double(),
+                               rtol=0, atol=1e-6)
+    assert out["observation"][1].tolist() == [0.0, 0.0]
+
+
+def test_a_mask_only_partial_reset_with_fit_noise_writes_the_noise_scales():
+    pf = ParticleFilterTransform(transform_model(learnable=True), 16, seed=0, fit_noise=OnlineNoiseFit())
+    out = mask_reset(pf, torch.tensor([True, False]), torch.zeros(2, 2))
+    torch.testing.assert_close(out["pf", "noise_scales"], torch.full((2, 1), 0.3), rtol=0, atol=1e-7)
+
+
+def test_a_missing_key_message_names_the_transform_the_key_and_the_leaf_keys_present():
+    td = TensorDict({"position": torch.zeros(2, 2), "sensor": {"range": torch.zeros(2, 1)}}, batch_size=[2])
+    with pytest.raises(ValueError, match=re.escape(
+            "KalmanFilterTransform: the model's observation_key 'observation' is not in the env's output "
+            "(keys: ['position', ('sensor', 'range')])")):
+        KalmanFilterTransform(transform_model())._reset(None, td)
+    radar = StateSpaceModel(GaussianPrior(M0.tolist(), 0.5), LinearGaussianDynamics(2, 0.1),
+                            LinearGaussianObservation(2, 0.3), observation_key="radar")
+    td = TensorDict({"radar": torch.zeros(2, 2), "sensor": {"range": torch.zeros(2, 1)}}, batch_size=[2])
+    with pytest.raises(ValueError, match=re.escape(
+            "ParticleFilterTransform: out_key 'observation' is not in the env's output (keys: ['radar', "
+            "('sensor', 'range'), ('pf', '_particles'), ('pf', '_log_weights'), ('pf', 'log_evidence'), "
+            "('pf', 'collapses'), ('pf', 'ess')])")):  # the state is written before the estimate
+        ParticleFilterTransform(radar, 8)._reset(None, td)
+
+
+@pytest.mark.parametrize("cls", [ParticleFilterTransform, KalmanFilterTransform])
+def test_calling_a_filter_transform_outside_an_env_says_where_it_belongs(cls):
+    td = TensorDict({"observation": torch.zeros(2, 2)}, batch_size=[2])
+    with pytest.raises(NotImplementedError, match=re.escape(
+            f"{cls.__name__} filters inside an env (it needs the env's step order); append it to a TransformedEnv")):
+        cls(transform_model())(td)
+
+
+def test_the_extra_state_of_an_unseeded_transform_round_trips_and_unseeds():
+    unseeded = ParticleFilterTransform(num_particles=8)
+    assert unseeded.get_extra_state() == {"seed": None, "generator": None, "device": None}
+    seeded = ParticleFilterTransform(num_particles=8, seed=4)
+    seeded.load_state_dict(unseeded.state_dict())
+    assert seeded.generator is None and repr(seeded).endswith("seed=None)")
+
+
+def test_the_extra_state_of_a_seeded_transform_holds_seed_generator_and_device_and_round_trips():
+    seeded = ParticleFilterTransform(num_particles=8, seed=5)
+    extra = seeded.get_extra_state()
+    assert extra["seed"] == 5 and extra["device"] == "cpu"
+    assert torch.equal(extra["generator"], torch.Generator().manual_seed(5).get_state())
+    fresh = ParticleFilterTransform(num_particles=8)
+    fresh.load_state_dict(seeded.state_dict())
+    assert repr(fresh).endswith("seed=5)") and fresh.generator.device == torch.device("cpu")
+    assert torch.equal(fresh.generator.get_state(), extra["generator"])
+
+
+def test_the_repr_shows_a_gradient_estimator_and_fit_noise_when_given():
+    assert repr(ParticleFilterTransform(num_particles=8, gradient="stop_gradient")) == (
+        "ParticleFilterTransform(in_keys=[], out_keys=['observation'], num_particles=8, resampling='systematic', "
+        "ess_threshold=0.5, gradient='stop_gradient', measurement_key='measurement', prefix='pf', seed=None)")
+    fitted = ParticleFilterTransform(num_particles=8, fit_noise=OnlineNoiseFit(every=3))
+    assert repr(fitted) == (
+        "ParticleFilterTransform(in_keys=[], out_keys=['observation'], num_particles=8, resampling='systematic', "
+        "ess_threshold=0.5, fit_noise=OnlineNoiseFit(every=3, lr=0.02, betas=(0.9, 0.999)), "
+        "measurement_key='measurement', prefix='pf', seed=None)")
+    assert repr(fitted.clone()) == repr(fitted)
+
+
+def test_a_kalman_transform_keeps_its_out_key_and_seed():
+    kf = KalmanFilterTransform(out_key="estimate", seed=3)
+    assert repr(kf) == ("KalmanFilterTransform(in_keys=[], out_keys=['estimate'], measurement_key='measurement', "
+                        "prefix='kf', seed=3)")
+    assert torch.equal(kf.generator.get_state(), torch.Generator().manual_seed(3).get_state())
+
+
+def test_a_generator_is_on_a_device_only_of_the_same_type():
+    from torchpf.transforms import _same_device
+
+    cpu = torch.Generator()
+    assert _same_device(cpu, torch.device("cpu"))
+    assert not _same_device(cpu, torch.device("cuda")) and not _same_device(cpu, torch.device("cuda", 0))
+
+
+def test_zeros_for_the_partial_reset_rows_take_the_particle_last_layout_of_their_values():
+    from torchpf.transforms import _zeros_like_layout
+
+    for like in (torch.ones(2, 3, 5).transpose(-1, -2), torch.ones(3, 5).t()):  # [.., N, D] over [.., D, N]
+        out = _zeros_like_layout(like, (4, *like.shape[1:]))
+        assert out.shape == (4, *like.shape[1:]) and not out.any()
+        assert not out.is_contiguous() and out.transpose(-1, -2).is_contiguous()
+    for like, shape in ((torch.ones(3, 4), (6, 4)), (torch.ones(3), (5,))):  # row-major, and one dim
+        out = _zeros_like_layout(like, shape)
+        assert out.shape == shape and out.is_contiguous() and not out.any()

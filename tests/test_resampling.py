@@ -105,28 +105,30 @@ def test_expected_counts_equal_n_w(scheme):
 
 
 def _per_row_chi_square(scheme, rows=1000, n=400, heavy=8, seed=1):
-    """Pearson's statistic of every row's offspring counts against ``N w``: ``[rows]``, with its degrees
-    of freedom. ``heavy`` particles share the weight (expected counts 30-75 each), the rest weigh 0."""
+    """Pearson's statistic of every row's offspring counts against that row's own ``N w``: ``[rows]``, with its
+    degrees of freedom. Every row has weights of its own: ``heavy`` particles of its own share them (expected
+    counts about 17-150 each), the rest weigh 0."""
     g = torch.Generator().manual_seed(seed)
-    w = torch.zeros(n, dtype=torch.float64)
-    chosen = torch.randperm(n, generator=g)[:heavy]
-    w[chosen] = torch.rand(heavy, generator=g, dtype=torch.float64) + 0.5
-    w = w / w.sum()
-    idx = resampling.get(scheme)(w.log().expand(rows, n), g)
-    counts = _counts(idx, n).double()
-    assert (counts.sum(-1) == n).all() and (counts[:, w == 0] == 0).all()
-    expected = n * w[chosen]
-    return ((counts[:, chosen] - expected) ** 2 / expected).sum(-1), heavy - 1
+    chosen = torch.rand(rows, n, generator=g).argsort(-1)[:, :heavy]
+    w = torch.zeros(rows, n, dtype=torch.float64)
+    w.scatter_(-1, chosen, torch.rand(rows, heavy, generator=g, dtype=torch.float64) + 0.5)
+    w = w / w.sum(-1, keepdim=True)
+    idx = resampling.get(scheme)(w.log(), g)
+    counts = torch.zeros(rows, n, dtype=torch.float64).scatter_add_(-1, idx, torch.ones(rows, n, dtype=torch.float64))
+    assert (counts.sum(-1) == n).all() and (counts[w == 0] == 0).all(), "a row drew from another row's weights"
+    expected = n * w.gather(-1, chosen)
+    return ((counts.gather(-1, chosen) - expected) ** 2 / expected).sum(-1), heavy - 1
 
 
 def test_multinomial_counts_pass_a_chi_square_test_row_by_row():
-    # Each row is one multinomial draw: its statistic follows chi-square(df). Across rows, their
-    # distribution must match chi-square(df) (Kolmogorov-Smirnov), about 5 % of rows exceed the 95 %
-    # point, and their sum (sensitive to a small bias shared by every row) follows chi-square(rows df).
+    # Each row is one multinomial draw from its own weights: its statistic follows chi-square(df). Across rows,
+    # their distribution must match chi-square(df) (Kolmogorov-Smirnov), the rows beyond the 95 % point must be
+    # a binomial(rows, 5 %) count, and their sum (sensitive to a small bias shared by every row) follows
+    # chi-square(rows df).
     chi2, df = _per_row_chi_square("multinomial")
     assert stats.kstest(chi2.numpy(), stats.chi2(df).cdf).pvalue > 1e-3
-    exceed = float((chi2 > stats.chi2(df).ppf(0.95)).double().mean())
-    assert 0.03 < exceed < 0.07, exceed
+    exceed = int((chi2 > stats.chi2(df).ppf(0.95)).sum())
+    assert stats.binomtest(exceed, chi2.numel(), 0.05).pvalue > 1e-3, exceed
     assert stats.chi2(chi2.numel() * df).sf(float(chi2.sum())) > 1e-3
 
 

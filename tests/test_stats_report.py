@@ -177,3 +177,88 @@ def test_sliding_mean_and_wilson_by_hand():
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
     lo, hi = stats.wilson_interval(30, 100)
     assert lo == pytest.approx(centre - half, abs=1e-6) and hi == pytest.approx(centre + half, abs=1e-6)
+
+
+# ---- the numbers behind Table 1 and the Q-learning figures ---------------------------------------------
+def test_table_one_cells_hold_each_phase_statistic_of_the_runs(tmp_path):
+    """Every run gets its own value in each of the 8 columns: each cell is the interval over that arm's seeds of
+    that column's value, and the headline CVs are the same cells."""
+    out = reproduction(tmp_path, {"none": [0.3, 0.35], "pf": [0.9, 0.92]})
+    columns = [(ph, kind, key) for ph in ("early", "late") for kind, key in
+               (("raw", "mean"), ("raw", "variance"), ("raw", "cv"), ("sliding_mean", "cv"))]
+    want = {}
+    for a, arm in enumerate(("none", "pf")):
+        for seed in (0, 1):
+            path = out / "qtable" / f"{arm}-s{seed}" / "metrics.json"
+            metrics = json.loads(path.read_text())
+            for c, (ph, kind, key) in enumerate(columns):
+                value = 1 + c + 0.1 * seed + 0.01 * a  # distinct per column, seed and arm
+                metrics["phases"][ph][kind][key] = value
+                want.setdefault((arm, c), []).append(value)
+            path.write_text(json.dumps(metrics))
+    data = report.build(out)
+    table = next(b for b in data["sections"][0]["blocks"] if b.get("title", "").startswith("Table 1"))
+    for row, arm in zip(table["rows"], ("none", "pf")):
+        assert row[:2] == [report.label(arm), 2]
+        for c, (_, _, key) in enumerate(columns):
+            assert row[2 + c] == report.ci(want[arm, c], low=None if key == "mean" else 0.0), (arm, columns[c])
+        head = data["headline"]["qtable"][arm]
+        assert (head["early_cv"], head["late_cv"], head["late_cv_sliding"]) == (row[4], row[8], row[9])
+
+
+def _qtable_figure_run(path: Path, arm: str, returns, window: int) -> Path:
+    from trainers.rundir import save_tensors
+
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps({"window": window, "filter": arm}))
+    (path / "eval.json").write_text("{}")
+    save_tensors(path / "episodes.pt", {"returns": torch.tensor(returns, dtype=torch.float64)})
+    return path
+
+
+def _drawn(monkeypatch):
+    """Keep the figures a plotting function saves (instead of writing them)."""
+    from trainers import plots
+
+    figures = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, dpi=110: figures.append(fig))
+    return plots, figures
+
+
+def test_qtable_figures_plot_the_sliding_means_of_the_runs(tmp_path, monkeypatch):
+    plots, figures = _drawn(monkeypatch)
+    rng = np.random.default_rng(0)
+    returns = [rng.integers(-50, 50, 60).astype(float), rng.integers(0, 100, 60).astype(float)]
+    w = 3
+
+    def sliding(x, k):  # by hand: the mean of each k consecutive values
+        return np.array([np.mean(x[i:i + k]) for i in range(len(x) - k + 1)])
+
+    runs = [_qtable_figure_run(tmp_path / f"pf-s{i}", "pf", r, w) for i, r in enumerate(returns)]
+    # learning curve: the mean over runs of the sliding means, each value at the episode count that completes it,
+    # with the band between the runs' lowest and highest
+    plots.qtable_learning_curves({"pf": runs}, tmp_path / "lc.png")
+    ax = figures.pop().axes[0]
+    curves = np.stack([sliding(r, w) for r in returns])
+    (line,) = ax.get_lines()
+    np.testing.assert_allclose(line.get_xdata(), np.arange(58) + w)
+    np.testing.assert_allclose(line.get_ydata(), curves.mean(0))
+    lo, hi = curves.min(0), curves.max(0)
+    for x, y in ax.collections[0].get_paths()[0].vertices:
+        i = int(round(x)) - w
+        assert np.isclose(y, lo[i]) or np.isclose(y, hi[i]), (x, y)
+    # late phase (first run), blocks of 5 and a smoothing window of 4: episodes 40-59 are the last third, the
+    # sliding means that end there are the last 20
+    monkeypatch.setattr(plots, "_qtable_plot_settings", lambda: {"late_block": 5, "late_smooth": 4})
+    plots.qtable_late_phase({"pf": runs}, tmp_path / "late.png")
+    left, right = figures.pop().axes
+    late = sliding(returns[0], w)[-20:]
+    blocks = late.reshape(4, 5)
+    (line,) = left.get_lines()
+    np.testing.assert_allclose(line.get_xdata(), 40 + 5 * (np.arange(4) + 0.5))
+    np.testing.assert_allclose(line.get_ydata(), blocks.mean(1))
+    ys = left.collections[0].get_paths()[0].vertices[:, 1]
+    assert np.isclose(ys.min(), blocks.min()) and np.isclose(ys.max(), blocks.max())
+    (line,) = right.get_lines()
+    np.testing.assert_allclose(line.get_xdata(), 40 + np.arange(17) + 3)
+    np.testing.assert_allclose(line.get_ydata(), sliding(late, 4))

@@ -9,6 +9,7 @@ import warnings
 
 import pytest
 import torch
+from conftest import DEVICES
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -299,12 +300,12 @@ def test_seeded_transform_is_reproducible():
     assert torch.equal(a["next", "observation"], b["next", "observation"])
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-def test_cuda():
-    env = TransformedEnv(GridNavEnv(batch_size=[8], device="cuda"), ParticleFilterTransform(num_particles=128))
+@pytest.mark.parametrize("device", DEVICES)
+def test_transform_runs_on_the_env_device(device):
+    env = TransformedEnv(GridNavEnv(batch_size=[8], device=device), ParticleFilterTransform(num_particles=128))
     check_env_specs(env)
     td = env.rollout(20, break_when_any_done=False)
-    assert td["next", "observation"].device.type == "cuda"
+    assert td["next", "observation"].device.type == device and td["next", "pf", "_particles"].device.type == device
 
 
 def test_step_and_maybe_reset_draws_only_the_reset_rows():

@@ -60,6 +60,7 @@ from torchrl.envs import Compose, EnvBase, ObservationNorm, Transform, Transform
 from torchrl.envs.batched_envs import BatchedEnvBase
 
 from torchpf.filter import FilterState, ParticleFilter
+from torchpf.fit import OnlineNoiseFit
 from torchpf.kalman import KalmanFilter, KalmanState, check_model
 
 DEFAULT_NUM_PARTICLES = 500  # the paper's grid filter; models may carry their own count
@@ -117,7 +118,7 @@ def _shaped(t: Tensor, shape) -> Tensor:
 def _zeros_like_layout(like: Tensor, shape: tuple) -> Tensor:
     """Zeros of ``shape`` (the leading dim may differ from ``like``'s), particle-last in memory (``[..., D, N]``
     behind a ``[..., N, D]`` view) when ``like`` is."""
-    if like.dim() >= 2 and not like.is_contiguous() and like.transpose(-1, -2).is_contiguous():
+    if like.dim() >= 2 and like.is_contiguous() and like.transpose(-1, -2).is_contiguous():
         return like.new_zeros((*shape[:-2], shape[-1], shape[-2])).transpose(-1, -2)
     return like.new_zeros(shape)
 
@@ -466,6 +467,11 @@ class ParticleFilterTransform(_FilterTransform):
         prefix: the sub-tensordict holding state and diagnostics (default ``"pf"``).
         seed: seed of the filter's own ``torch.Generator`` (default ``None``: torch's global RNG).
         compile: forwarded to the filter (opt-in ``torch.compile``), if the filter supports it.
+        fit_noise: a :class:`torchpf.fit.OnlineNoiseFit` to fit the model's learnable observation noise
+            scales online from the readings filtered (default ``None``: the scales stay as given). It needs
+            ``model=`` with learnable scales; it then also writes ``(prefix, "noise_scales")`` ``[*B, P]``
+            (the scales each step used), :attr:`noise_scales` reads them, and ``state_dict()`` holds its
+            optimiser state. The filter itself then runs without autograd.
 
     Keys: reads ``in_keys`` (the model's ``observation_key``: ``"radar"`` or ``"observation"`` on the
     grid, ``"observation"`` on the car) and the action; writes ``out_keys``, ``measurement_key``,
@@ -495,8 +501,11 @@ resampling='systematic', ess_threshold=0.5, measurement_key='measurement', prefi
 
     def __init__(self, model=None, num_particles: int | None = None, resampling: str = "systematic",
                  ess_threshold: float = 0.5, gradient: str | None = None, *, out_key="observation",
-                 measurement_key="measurement", prefix: str = "pf", seed: int | None = None, **filter_kwargs):
+                 measurement_key="measurement", prefix: str = "pf", seed: int | None = None,
+                 fit_noise: OnlineNoiseFit | None = None, **filter_kwargs):
         # validate now: bad values fail where they enter, not at the first reset
+        if fit_noise is not None and not isinstance(fit_noise, OnlineNoiseFit):
+            raise ValueError(f"fit_noise must be a torchpf.fit.OnlineNoiseFit or None, got {type(fit_noise).__name__}")
         ParticleFilter(nn.Module(), num_particles=DEFAULT_NUM_PARTICLES if num_particles is None
                        else num_particles, resampling=resampling, ess_threshold=ess_threshold,
                        gradient=gradient, **filter_kwargs)
@@ -504,6 +513,50 @@ resampling='systematic', ess_threshold=0.5, measurement_key='measurement', prefi
         self._num_particles = num_particles
         self.filter_kwargs = dict(resampling=resampling, ess_threshold=ess_threshold, gradient=gradient,
                                   **filter_kwargs)
+        self.fit_noise = fit_noise
+
+    # -- online noise fitting (off: none of these changes a thing) ---------------------------------
+    @property
+    def noise_scales(self) -> dict[str, Tensor]:
+        """The model's learnable noise scales now, ``{module name: sigma}`` (``{}`` without ``fit_noise``)."""
+        return {} if self.fit_noise is None else self.fit_noise.scales(self.model)
+
+    def _reset(self, tensordict, tensordict_reset):
+        if self.fit_noise is None:
+            return super()._reset(tensordict, tensordict_reset)
+        with torch.no_grad():
+            return super()._reset(tensordict, tensordict_reset)
+
+    def _step(self, tensordict, next_tensordict):
+        if self.fit_noise is None:
+            return super()._step(tensordict, next_tensordict)
+        with torch.no_grad():
+            out = super()._step(tensordict, next_tensordict)
+        model = self.model
+        self.fit_noise.update(model, self._read_state(tensordict, model), self._read_state(out, model),
+                              self._measurement(out, model))
+        return out
+
+    def _write(self, td, state, model, flt):
+        return self._with_scales(super()._write(td, state, model, flt), model)
+
+    def _write_fresh_rows(self, td, env_mask, observation, model, flt, generator):
+        return self._with_scales(super()._write_fresh_rows(td, env_mask, observation, model, flt, generator), model)
+
+    def _with_scales(self, td: TensorDictBase, model) -> TensorDictBase:
+        if self.fit_noise is not None:
+            scales = self.fit_noise.scale_vector(model)
+            td.set((self.prefix, "noise_scales"), scales.expand(*td.batch_size, scales.numel()))
+        return td
+
+    def _add_specs(self, spec: Composite, with_outputs: bool) -> Composite:
+        spec = super()._add_specs(spec, with_outputs)
+        if with_outputs and self.fit_noise is not None:
+            self.fit_noise.check(self.model)
+            size = self.fit_noise.scale_vector(self.model).numel()
+            spec[(self.prefix, "noise_scales")] = Unbounded(shape=(*spec.shape, size), dtype=torch.get_default_dtype(),
+                                                            device=spec.device)
+        return spec
 
     @property
     def num_particles(self) -> int | None:
@@ -537,7 +590,8 @@ resampling='systematic', ess_threshold=0.5, measurement_key='measurement', prefi
 
     def _settings(self) -> dict:
         kw = {k: v for k, v in self.filter_kwargs.items() if k != "gradient" or v is not None}
-        return {"num_particles": self.num_particles, **kw}
+        fit = {} if self.fit_noise is None else {"fit_noise": self.fit_noise}
+        return {"num_particles": self.num_particles, **kw, **fit}
 
 
 class KalmanFilterTransform(_FilterTransform):

@@ -6,6 +6,7 @@ Run it::
     python -m trainers.qtable --filter none --obs-model cartesian --obs-sigma 0.5
     python -m trainers.qtable --resume runs/qtable-pf-0     # continue an interrupted run
     python -m trainers.qtable --filter pf --seeds 1 2 3 --out runs/qtable-pf   # runs/qtable-pf/seed-1/ ... seed-3/
+    python -m trainers.qtable --filter pf --fit-noise --noise-guess 2   # the sensor's noise not known: fitted online
 
 Defaults: ``configs/qtable.yaml`` over ``configs/grid.yaml``; ``--config FILE`` replaces any of its keys. The
 agent's state is its position estimate (``observation``: the raw measurement, or the (extended) Kalman or
@@ -25,6 +26,11 @@ also the next node. Rewards and success come from the true state. Choices where 
   thirds, raw and of the ``window``-episode sliding mean (a sliding value belongs to the phase of its last
   episode; ``cv_meaningful: false`` when the mean cannot be told from zero); the greedy policy's success
   over ``eval_episodes`` fresh noisy episodes (Wilson interval), a random policy's beside it.
+* An agent that does not know its sensor's noise: ``--noise-guess G`` starts the particle filter from G x the
+  true sensor sigmas, and ``--fit-noise`` fits them online from the filter's own readings
+  (:class:`torchpf.fit.OnlineNoiseFit`, an Adam step on the evidence gradient every ``fit_every`` steps). The
+  greedy evaluation's filter uses the final scales, fixed. ``noise_fit.json`` holds the scales after each fit
+  step, ``metrics.json`` the final ones and their ratio to the truth.
 * Checkpoints hold the Q-table, counters, logs, every RNG state and the carried tensordict (the env's episode
   state, the filter's clouds): ``--resume`` continues bit for bit.
 * Threads: ``threads: 0`` (the default) shares torch's default thread count evenly among the runs of this
@@ -36,12 +42,13 @@ also the next node. Rewards and success come from the true state. Choices where 
 
 Run directory (default ``runs/qtable-<filter>-<seed>``): ``config.json``, ``checkpoint.pt``, ``episodes.pt``
 (return, success, length per episode), ``q_table.pt``, ``eval.json`` (with the greedy policy's first path),
-figures, and ``metrics.json`` last.
+``noise_fit.json`` (with ``--fit-noise``), figures, and ``metrics.json`` last.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import shutil
 import sys
 import time
@@ -50,9 +57,12 @@ import numpy as np
 import torch
 import yaml
 from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
 
 import configs
 from envs.grid import OBS_MODELS
+from torchpf import ParticleFilterTransform
+from torchpf.fit import OnlineNoiseFit, learnable_observation
 from trainers import cli
 from trainers.cli import fail
 from trainers.evaluate import FILTERS, base_env, evaluate, make_grid_env
@@ -107,6 +117,11 @@ def build_parser(d: dict) -> argparse.ArgumentParser:
     add("--process-sigma", "motion noise per step", type=cli.positive_float)
     add("--require-all-nodes", "success needs every node hit in order first (use with --node-index)", action=flag_on)
     add("--node-index", "add the next-node index to the table's state: Q [51, 51, K, A]", action=flag_on)
+    add("--noise-guess", "the particle filter starts from this x the true sensor sigmas (pf)", type=cli.positive_float)
+    add("--fit-noise", "fit the particle filter's sensor sigmas online from its own readings (pf)", action=flag_on)
+    add("--fit-every", "filter steps per online noise-fit step (--fit-noise)", type=cli.positive_int)
+    add("--fit-lr", "Adam learning rate of the online noise fit, on the log-sigmas (--fit-noise)",
+        type=cli.positive_float)
     add("--alpha", "learning rate", type=cli.positive_float)
     add("--gamma", "discount", type=cli.unit_float)
     add("--epsilon-start", "exploration rate at the start", type=cli.unit_float)
@@ -167,7 +182,40 @@ def check_config(c: dict) -> None:
         if not good:
             raise ValueError(f"{key} must be {expected}, got {c[key]!r}")
     cli.check_device(c["device"])
+    if noise_unknown(c):
+        if c["filter"] != "pf":
+            raise ValueError(f"noise_guess and fit_noise need filter pf, got filter {c['filter']!r}")
+        if not 0 < c["noise_guess"] < float("inf"):
+            raise ValueError(f"noise_guess must be a finite number > 0, got {c['noise_guess']!r}")
+        OnlineNoiseFit(every=c["fit_every"], lr=c["fit_lr"])  # its checks of fit_every and fit_lr
     make_grid_env(c["env"], c["filter"], 1, 0, c["num_particles"])  # the filter name's, env's and filter's checks
+
+
+def noise_unknown(cfg: dict) -> bool:
+    """Whether the filter starts from a guess of the sensor's noise (``noise_guess`` other than 1, or fitted)."""
+    return bool(cfg.get("fit_noise", False)) or cfg.get("noise_guess", 1.0) != 1.0
+
+
+def make_env(cfg: dict, num_envs: int, seed: int, device, model=None):
+    """The run's env (:func:`make_grid_env`); when the noise is not known (:func:`noise_unknown`), its particle
+    filter's model starts from ``noise_guess`` x the true sensor sigmas, fitted online with ``fit_noise``, or is
+    ``model`` (a fitted one, fixed: the evaluation's filter)."""
+    if not noise_unknown(cfg):
+        return make_grid_env(cfg["env"], cfg["filter"], num_envs, seed, cfg["num_particles"], device)
+    grid = make_grid_env(cfg["env"], "none", num_envs, seed, device=device)
+    fit = None
+    if model is None:
+        model = learnable_observation(grid.state_space_model(), cfg["noise_guess"]).requires_grad_(cfg["fit_noise"])
+        fit = OnlineNoiseFit(every=cfg["fit_every"], lr=cfg["fit_lr"]) if cfg["fit_noise"] else None
+    return TransformedEnv(grid, ParticleFilterTransform(model, num_particles=cfg["num_particles"], seed=seed + 1,
+                                                        fit_noise=fit))
+
+
+def sensor_sigmas(model) -> dict[str, float]:
+    """The sensor sigmas of a grid model by name (``range_sigma``, ``bearing_sigma`` or ``obs_sigma``)."""
+    values = model.observation.scale().detach().reshape(-1).tolist()
+    names = ("range_sigma", "bearing_sigma") if len(values) == 2 else ("obs_sigma",)
+    return dict(zip(names, values))
 
 
 def state_index(observation: torch.Tensor, target_index: torch.Tensor, grid, cfg: dict) -> torch.Tensor:
@@ -291,8 +339,12 @@ def train(cfg: dict, run: RunDir, ckpt: dict | None, share: CoreShare, progress:
     # ---- seeding, threads, env
     seed, B, device = cfg["seed"], cfg["num_envs"], torch.device(cfg["device"])
     seed_everything(seed)
-    env = make_grid_env(cfg["env"], cfg["filter"], B, seed, cfg["num_particles"], device)
+    env = make_env(cfg, B, seed, device)
     grid = base_env(env)
+    fit = getattr(getattr(env, "transform", None), "fit_noise", None)  # the online noise fit, if any
+    true = sensor_sigmas(grid.state_space_model())
+    # [fit steps, finished episodes, *sigmas]: the guess, then the scales after each fit step
+    noise_log = [] if fit is None else [[0, 0, *sensor_sigmas(env.transform.model).values()]]
     agent_gen = torch.Generator(device=device).manual_seed(seed + 2)
     td = env.reset()  # also creates the filter's generator
     gens = {"env": grid.generator, "filter": getattr(getattr(env, "transform", None), "generator", None),
@@ -307,13 +359,20 @@ def train(cfg: dict, run: RunDir, ckpt: dict | None, share: CoreShare, progress:
         q, counters, ret, length = ckpt["q"], dict(ckpt["counters"]), ckpt["ret"], ckpt["len"]
         logs = {k: v.tolist() for k, v in ckpt["logs"].items()}
         td = TensorDict(dict(ckpt["carry"]), batch_size=grid.batch_size, device=device).unflatten_keys("/")
+        if fit is not None:
+            env.transform.model.load_state_dict(ckpt["noise"]["model"])
+            fit.load_state_dict(ckpt["noise"]["fit"])
+            noise_log = ckpt["noise"]["log"].tolist()
 
     def checkpoint():
         counters["wall_time"] = wall_before + time.perf_counter() - start
         counters["cpu_time"] = cpu_before + time.process_time() - cpu_start
         run.save_checkpoint({"q": q, "counters": counters, "ret": ret, "len": length, "rng": capture_rng(gens),
                              "logs": {k: torch.tensor(v, dtype=LOGS[k]) for k, v in logs.items()},
-                             "carry": dict(td.flatten_keys("/").items())})
+                             "carry": dict(td.flatten_keys("/").items()),
+                             **({} if fit is None else {"noise": {
+                                 "model": env.transform.model.state_dict(), "fit": fit.state_dict(),
+                                 "log": torch.tensor(noise_log, dtype=torch.float64).reshape(-1, 2 + len(true))}})})
 
     # ---- the loop: act epsilon-greedily, step (auto-resetting finished rows), update, log
     q_flat, A, total, label = q.view(-1, q.shape[-1]), q.shape[-1], cfg["episodes"], f"qtable {cfg['filter']} s{seed}"
@@ -345,6 +404,8 @@ def train(cfg: dict, run: RunDir, ckpt: dict | None, share: CoreShare, progress:
                 counters["finished"] += rows.numel()
                 ret, length = ret.masked_fill(done, 0.0), length.masked_fill(done, 0)
             td = td_next
+            if fit is not None and fit.updates > noise_log[-1][0]:
+                noise_log.append([fit.updates, counters["finished"], *sensor_sigmas(env.transform.model).values()])
             if progress and counters["finished"] >= next_log:
                 rate = counters["finished"] / max(wall_before + time.perf_counter() - start, 1e-9)
                 recent = slice(-cfg["log_every"], None)
@@ -367,7 +428,8 @@ def train(cfg: dict, run: RunDir, ckpt: dict | None, share: CoreShare, progress:
     run.save_tensors("episodes.pt", episodes)
     run.save_tensors("q_table.pt", q.cpu())
     eval_start, n_eval, eval_seed = time.perf_counter(), cfg["eval_episodes"], seed + cfg["eval_seed_offset"]
-    greedy = evaluate(make_grid_env(cfg["env"], cfg["filter"], n_eval, eval_seed, cfg["num_particles"], device),
+    fitted = copy.deepcopy(env.transform.model).requires_grad_(False) if noise_unknown(cfg) else None
+    greedy = evaluate(make_env(cfg, n_eval, eval_seed, device, fitted),
                       lambda t: q_flat[state_index(t["observation"], t["target_index"], grid, cfg)].argmax(-1),
                       cfg["confidence"])
     rand_gen = torch.Generator(device=device).manual_seed(eval_seed + 2)
@@ -375,6 +437,14 @@ def train(cfg: dict, run: RunDir, ckpt: dict | None, share: CoreShare, progress:
                     lambda t: torch.randint(A, (n_eval,), generator=rand_gen, device=device), cfg["confidence"])
     run.write_json("eval.json", {"greedy": greedy, "random": rand})
     train_time = counters["wall_time"]
+    noise = None
+    if fitted is not None:
+        final = sensor_sigmas(fitted)
+        noise = {"fitted": bool(cfg["fit_noise"]), "guess": cfg["noise_guess"], "true": true, "final": final,
+                 "ratio": {k: final[k] / true[k] for k in true},
+                 "updates": 0 if fit is None else fit.updates, "skipped": 0 if fit is None else fit.skipped}
+        if fit is not None:
+            run.write_json("noise_fit.json", {**noise, "columns": ["fit_steps", "episodes", *true], "log": noise_log})
     metrics = json_ready({
         "filter": cfg["filter"], "seed": seed, "episodes": len(logs["returns"]), "window": cfg["window"],
         "phases": phase_metrics(cfg, episodes["returns"], episodes["successes"]),
@@ -383,7 +453,8 @@ def train(cfg: dict, run: RunDir, ckpt: dict | None, share: CoreShare, progress:
         "random_policy": {k: v for k, v in rand.items() if k != "path"},
         "train_time_s": train_time, "train_cpu_time_s": counters["cpu_time"],
         "eval_time_s": time.perf_counter() - eval_start, "episodes_per_s": total / max(train_time, 1e-9),
-        "env_steps": counters["env_steps"], "env_steps_per_s": counters["env_steps"] / max(train_time, 1e-9)})
+        "env_steps": counters["env_steps"], "env_steps_per_s": counters["env_steps"] / max(train_time, 1e-9),
+        **({} if noise is None else {"noise": noise})})
     if cfg["figures"]:
         from trainers import plots
 
@@ -396,6 +467,9 @@ def train(cfg: dict, run: RunDir, ckpt: dict | None, share: CoreShare, progress:
         print(f"[{label}] done: {total} episodes in {train_time:.1f} s (CPU {counters['cpu_time']:.1f} s); greedy "
               f"success {100 * e['success_rate']:.2f}% [{100 * e['ci95'][0]:.2f}, {100 * e['ci95'][1]:.2f}] over "
               f"{e['episodes']} episodes (random {100 * rand['success_rate']:.2f}%); reward CV {cv}", flush=True)
+        if noise is not None:
+            print(f"[{label}] sensor sigmas {'fitted' if noise['fitted'] else 'guessed'} / true: "
+                  + ", ".join(f"{k} {v:.3f}" for k, v in noise["ratio"].items()), flush=True)
     return metrics
 
 
