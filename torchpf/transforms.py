@@ -118,7 +118,7 @@ def _shaped(t: Tensor, shape) -> Tensor:
 def _zeros_like_layout(like: Tensor, shape: tuple) -> Tensor:
     """Zeros of ``shape`` (the leading dim may differ from ``like``'s), particle-last in memory (``[..., D, N]``
     behind a ``[..., N, D]`` view) when ``like`` is."""
-    if like.dim() >= 2 and like.is_contiguous() and like.transpose(-1, -2).is_contiguous():
+    if like.dim() >= 2 and not like.is_contiguous() and like.transpose(-1, -2).is_contiguous():
         return like.new_zeros((*shape[:-2], shape[-1], shape[-2])).transpose(-1, -2)
     return like.new_zeros(shape)
 
