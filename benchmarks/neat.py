@@ -9,8 +9,8 @@ crashing at once); mean episode length is printed next to the times. Then a popu
 
 The paper's run itself (``--parts paper``): its evolution time after start-up (the trainer's ``wall_s``) with
 the per-radar filter (target: at most 6 s) and the pose filter (``--pf-model pose``, target: at most 20 s),
-beside the same run without a filter; a missed target prints its ceiling: the seconds per batched env step at
-the paper's population (measured here, 30 cars driving) against the steps the run took.
+beside the same run without a filter; a missed target prints its ceiling: the run's batched env steps (its history's
+``env_steps``) and the time per step the target allows.
 
 Last, many seeds in one batch: the paper's NEAT run (``--filter pf --generations 20 --episodes-per-genome 1
 --angle-noise 20 --distance-noise 50``) for one seed and for ten seeds side by side (``--seeds 1 ... 10``),
@@ -74,9 +74,9 @@ def baseline_generation(genomes, config, filter_name, noise, max_steps, seed) ->
     return time.perf_counter() - start, returns, lengths
 
 
-def step_seconds(batch, filter_name, noise, max_steps, steps=100, pf_model="radar") -> float:
+def step_seconds(batch, filter_name, noise, max_steps, steps=100) -> float:
     """Seconds per ``env.step`` + ``step_mdp`` of a batch-``batch`` env (random actions)."""
-    env = nb.make_env(batch, filter_name, "default", noise[0], noise[1], max_steps, pf_model, "cpu")
+    env = nb.make_env(batch, filter_name, "default", noise[0], noise[1], max_steps, "radar", "cpu")
     nb.seed_env(env, 0)
     td = env.reset()
     start = time.perf_counter()
@@ -124,8 +124,10 @@ def timed_run(flags: list[str], out: Path) -> dict:
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     metrics = [json.loads(p.read_text()) for p in sorted(out.rglob("metrics.json"))]
+    history = json.loads(sorted(out.rglob("history.json"))[0].read_text())
     return {"wall": wall, "cpu": after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime,
-            "evolution": metrics[0]["wall_s"], "runs": len(metrics)}
+            "evolution": metrics[0]["wall_s"], "runs": len(metrics),
+            "env_steps": sum(row.get("env_steps", 0) for row in history)}
 
 
 def paper_part() -> None:
@@ -143,12 +145,10 @@ def paper_part() -> None:
             line += f"   target <= {target:g} s: {'met' if r['evolution'] <= target else 'NOT met'}"
         print(line, flush=True)
         if target is not None and r["evolution"] > target:
-            noise = [float(PAPER_RUN[PAPER_RUN.index(f) + 1]) for f in ("--angle-noise", "--distance-noise")]
-            step = step_seconds(30, "pf", noise, 500, pf_model=name)
-            steps = r["evolution"] / step
-            print(f"    ceiling: a step of 30 cars takes {step * 1e3:.2f} ms here, so the run took about "
-                  f"{steps:,.0f} batched steps (neat-python's own work counted as steps); {target:g} s allows "
-                  f"{target / steps * 1e3:.2f} ms per step", flush=True)
+            per_step = r["evolution"] / r["env_steps"]
+            print(f"    ceiling: the run stepped its 30 cars {r['env_steps']:,} times ({per_step * 1e3:.2f} ms a step, "
+                  f"neat-python's own work included); {target:g} s allows {target / r['env_steps'] * 1e3:.2f} ms a "
+                  f"step, {per_step * r['env_steps'] / target:.1f}x fewer ops or cheaper ones", flush=True)
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 

@@ -123,6 +123,7 @@ class Evaluator:
     def __init__(self, filter_name, track, angle_noise, distance_noise, episodes, max_steps, input_scale,
                  pf_model="radar", device="cpu", dtype=torch.float64):
         self.env_args = (filter_name, track, angle_noise, distance_noise, max_steps, pf_model, device)
+        self.env_steps = []  # per seed of the last rollout: the steps of its longest episode (a run alone's steps)
         self.episodes, self.max_steps, self.input_scale = episodes, max_steps, input_scale
         self.device, self.dtype = device, dtype
         self._envs = {}
@@ -144,9 +145,10 @@ class Evaluator:
         seed_blocks(env, seeds, sizes)
         returns, lengths, poses = rollout(net, env, len(genomes), episodes, self.input_scale, self.max_steps,
                                           record_pose)
-        out, row = [], 0
+        out, row, self.env_steps = [], 0, []
         for group, size in zip(groups, sizes):
             block = slice(row, row + size)
+            self.env_steps.append(int(lengths[block].max()))
             mine = None if poses is None else poses[: int(lengths[block].max()) + 1, block]
             out.append((returns.view(-1)[block].view(len(group), episodes), mine))
             row += size
@@ -166,6 +168,7 @@ class SeedRun:
         self.run, self.seed, self.population, self.history, self.rng_state = run, seed, population, history, rng_state
         self.rng = torch.Generator().manual_seed(seed)
         self.first_generation, self.generations_run, self.solved, self.started = population.generation, 0, False, 0.0
+        self.env_steps = 0
         self.label = label  # the prefix of its lines on stdout
         population.add_reporter(GenerationLog(self, quiet))
 
@@ -232,7 +235,7 @@ class GenerationLog(neat.reporting.BaseReporter):
 
     def end_generation(self, config, population, species_set):
         s = self.seed_run
-        r = self.row | {"seconds": time.perf_counter() - s.started}
+        r = self.row | {"seconds": time.perf_counter() - s.started, "env_steps": s.env_steps}
         s.history.append(r)
         if not self.quiet:
             print(f"{s.label}gen {r['generation']:3d}  best {r['best']:9.1f}  mean {r['mean']:9.1f}  species "
@@ -256,9 +259,9 @@ def evolve(runs, evaluator: Evaluator, generations: int) -> None:
         seeds = [r.draw_seed() for r in active]
         results = evaluator.returns([[g for _, g in group] for group in groups], active[0].population.config,
                                     seeds)
-        for r, group, (returns, _) in zip(active, groups, results):
+        for r, group, (returns, _), steps in zip(active, groups, results, evaluator.env_steps):
             fitness = dict(zip([gid for gid, _ in group], returns.mean(1).tolist()))
-            r.started, r.generations_run = start, r.generations_run + 1
+            r.started, r.generations_run, r.env_steps = start, r.generations_run + 1, steps
             generation = r.population.generation
             with r.own_rng():
                 r.population.run(lambda genomes, _config, fitness=fitness: _assign(genomes, fitness), 1)
