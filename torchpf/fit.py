@@ -60,8 +60,6 @@ def fit_noise(model: nn.Module, observations: Tensor, controls: Tensor | None = 
         history.append(objective.item())
         if verbose and (it % max(1, iterations // 10) == 0 or it == iterations - 1):
             print(f"fit {it + 1}/{iterations}: log-evidence per step {history[-1]:.4f}")
-    if any(math.isnan(h) for h in history):
-        raise ValueError("NaN in the fitting history")
     return history
 
 
