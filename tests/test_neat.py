@@ -23,6 +23,7 @@ from neat.graphs import feed_forward_layers
 
 import configs
 import torchpf
+from tests.cli_exit import expect_one_line_exit
 from trainers import experiments
 from trainers import feed_forward as ff
 from trainers import neat as tn
@@ -356,13 +357,7 @@ def history(out):
 
 
 def one_line_exit(capsys, argv) -> str:
-    """Run main(argv), expect exit code 2 and exactly one stderr line naming the program; return it."""
-    with pytest.raises(SystemExit) as info:
-        tn.main(argv)
-    assert info.value.code == 2
-    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("python -m trainers.neat: error: "), lines
-    return lines[0]
+    return expect_one_line_exit(capsys, tn.main, "python -m trainers.neat", argv)
 
 
 @pytest.fixture(scope="module")

@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from envs.grid import GridNavEnv
+from tests.cli_exit import expect_one_line_exit
 from trainers import qtable, rundir
 from trainers.rundir import load_tensors
 
@@ -42,13 +43,7 @@ def reference_update(q, s, a, r, s_next, terminated, alpha, gamma):
 
 
 def one_line_exit(capsys, argv) -> str:
-    """Run main(argv), expect exit code 2 and exactly one stderr line; return it."""
-    with pytest.raises(SystemExit) as info:
-        qtable.main(argv)
-    assert info.value.code == 2
-    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("python -m trainers.qtable: error: "), lines
-    return lines[0]
+    return expect_one_line_exit(capsys, qtable.main, "python -m trainers.qtable", argv)
 
 
 # ---- the update ------------------------------------------------------------------------------

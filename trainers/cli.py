@@ -135,3 +135,11 @@ def writable_dir(path: Path | str, prog: str) -> Path:
     except OSError as exc:
         fail(prog, f"cannot write to --out {str(path)!r}: {exc.strerror or exc}")
     return path
+
+
+def distinct_seeds(seeds: list[int], prog: str) -> list[int]:
+    """``--seeds`` in increasing order; a seed given twice exits with a one-line ``prog: error`` (code 2)."""
+    twice = sorted({k for k in seeds if seeds.count(k) > 1})
+    if twice:
+        fail(prog, f"--seeds {' '.join(map(str, seeds))}: seed {twice[0]} appears twice; expected distinct seeds")
+    return sorted(seeds)

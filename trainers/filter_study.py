@@ -745,13 +745,19 @@ def _colors(names):
     return {n: cycle[i % len(cycle)] for i, n in enumerate(names)}
 
 
-def figure_accuracy(study: dict, path: Path) -> None:
-    """RMSE by phase (5-radar RMS) and bias per radar, every source, on the scripted and the winners' drives."""
-    plt = plots.pyplot()
+def _accuracy_panels(study: dict) -> list[tuple[str, dict]]:
+    """``(title, accuracy)`` of the scripted drive and of one arm's winners' drives (the radar arm's if run)."""
     panels = [("centering driver", study["scripted"]["accuracy"])] if "scripted" in study else []
     if study.get("winners"):
         arm = "radar" if "radar" in study["winners"] else next(iter(study["winners"]))
         panels.append((f"{arm} winners' drives", study["winners"][arm]["accuracy"]))
+    return panels
+
+
+def figure_accuracy(study: dict, path: Path) -> None:
+    """RMSE by phase (5-radar RMS) and bias per radar, every source, on the scripted and the winners' drives."""
+    plt = plots.pyplot()
+    panels = _accuracy_panels(study)
     if not panels:
         return
     fig, axes = plt.subplots(2, len(panels), figsize=(6.5 * len(panels), 7.5), squeeze=False)
@@ -781,10 +787,7 @@ def figure_accuracy(study: dict, path: Path) -> None:
 def figure_lag(study: dict, path: Path) -> None:
     """RMSE (5-radar RMS) against steps since the last turn, every source, scripted and winners' drives."""
     plt = plots.pyplot()
-    panels = [("centering driver", study["scripted"]["accuracy"])] if "scripted" in study else []
-    if study.get("winners"):
-        arm = "radar" if "radar" in study["winners"] else next(iter(study["winners"]))
-        panels.append((f"{arm} winners' drives", study["winners"][arm]["accuracy"]))
+    panels = _accuracy_panels(study)
     if not panels:
         return
     fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)

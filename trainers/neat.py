@@ -141,18 +141,15 @@ def open_saved(path: Path, defaults: dict) -> tuple[list[tuple[RunDir, dict]], b
 
 def run_seeds(args, d: dict, saved, several: bool) -> list[int]:
     """The seeds to run: ``--seed``, ``--seeds`` (distinct, in increasing order) or those of the run resumed."""
-    if args.seeds is not None and len(set(args.seeds)) < len(args.seeds):
-        twice = sorted({k for k in args.seeds if args.seeds.count(k) > 1})
-        cli.fail(PROG, f"--seeds {' '.join(map(str, args.seeds))}: seed {twice[0]} appears twice; expected distinct "
-                       "seeds")
+    ordered = None if args.seeds is None else cli.distinct_seeds(args.seeds, PROG)
     if saved is None:
-        return [args.seed] if args.seeds is None else sorted(args.seeds)
+        return [args.seed] if ordered is None else ordered
     if not several:
         if args.seeds is not None:
             cli.fail(PROG, f"--seeds: {str(args.resume)!r} is a run of one seed (--seed {saved[0][1]['seed']})")
         return [args.seed]
     seeds = [cfg["seed"] for _, cfg in saved]
-    if args.seeds is not None and sorted(args.seeds) != seeds:
+    if ordered is not None and ordered != seeds:
         cli.fail(PROG, f"--seeds {' '.join(map(str, args.seeds))}: the run in {str(args.resume)!r} has seeds {seeds}")
     if args.seed != d["seed"]:
         cli.fail(PROG, f"--seed {args.seed}: {str(args.resume)!r} is a run of the seeds {seeds}")

@@ -291,16 +291,14 @@ def run_seeds(args: argparse.Namespace, cfg: dict) -> dict[int, dict]:
 
     if args.resume is not None:
         fail(PROG, "--seeds cannot be given with --resume (run the --seeds command again: it resumes its runs)")
-    twice = sorted({k for k in args.seeds if args.seeds.count(k) > 1})
-    if twice:
-        fail(PROG, f"--seeds: seed {twice[0]} appears twice; expected distinct seeds")
+    seeds = cli.distinct_seeds(args.seeds, PROG)
     try:
         check_config(cfg)
     except ValueError as exc:
         fail(PROG, exc)
     out = cli.writable_dir(args.out or f"runs/qtable-{cfg['filter']}-seeds", PROG)
     units = []
-    for k in sorted(args.seeds):
+    for k in seeds:
         unit_dir = out / f"seed-{k}"
         run = RunDir(unit_dir)
         if run.file(CONFIG).exists():
