@@ -1,4 +1,4 @@
-# Car navigation task (paper Sec. "Car Navigation (NEAT)", Appendix B; ../shared/SPEC.md "envs/car").
+# Car navigation task (paper Sec. "Car Navigation (NEAT)", Appendix B).
 # Coordinates are image pixels: x = column (right), y = row (down); a heading of 0 deg points to +x
 # and positive headings turn counter-clockwise on screen (left), as in the pygame tutorial.
 map:

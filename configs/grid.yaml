@@ -1,4 +1,4 @@
-# Grid navigation task (paper Sec. Q-learning; ../shared/SPEC.md "envs/grid").
+# Grid navigation task (paper Sec. Q-learning).
 domain: [0.0, 12.0]          # square domain [lo, hi]^2
 start: [2.8, 2.8]            # episode start; the start and the filters' prior add one process-noise draw
 headings: 8                  # 0, 45, ..., 315 degrees

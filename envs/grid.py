@@ -1,4 +1,4 @@
-"""Grid navigation along a wave path: the paper's Q-learning task (SPEC "envs/grid").
+"""Grid navigation along a wave path: the paper's Q-learning task.
 
 An agent at ``s = (x, y)`` in ``[0, 12]^2`` moves ``s' = s + v (cos th, sin th) + eta`` with one of
 8 headings x 3 speeds (24 discrete actions) and ``eta ~ N(0, sigma_p^2 I)``. It should visit, in
