@@ -24,7 +24,8 @@ State: the env is stateless in TorchRL's sense (as its pendulum tutorial). The e
 registered in both the observation and the state spec; ``step(td)`` continues from the state in
 ``td``, so a rollout, a collector and a checkpoint of the last tensordict all carry it. The env
 object holds only the track and its noise generator ``env.generator`` (seeded by ``seed=`` or
-:meth:`set_seed`; without either, by one draw of torch's global RNG).
+:meth:`set_seed`; without either, by one draw of torch's global RNG). A
+:class:`torchpf.rng.BlockGenerators` there gives each block of cars its own generator.
 
 Heading convention: image pixels (x right, y down); heading 0 points to +x, positive headings
 turn left (counter-clockwise on screen); ``pose`` holds degrees wrapped to [-180, 180).
@@ -80,6 +81,7 @@ from torchrl.envs import EnvBase
 from envs.grid import as_batch_size, read_state
 from envs.tracks import Track, constant
 from envs.tracks import _cfg as _track_cfg
+from torchpf import rng
 from torchpf.models import (
     AdditiveGaussianDynamics,
     GaussianPrior,
@@ -263,7 +265,7 @@ class CarEnv(EnvBase):
         ``N(0, angle_noise deg)`` each when ``angle_noise > 0`` (drawn from ``self.generator``)."""
         a = heading.unsqueeze(-1) + self.radar_angles
         if angle_noise > 0:
-            a = a + math.radians(angle_noise) * torch.randn(a.shape, generator=self.generator, device=a.device)
+            a = a + math.radians(angle_noise) * rng.randn(a.shape, self.generator, device=a.device)
         return self.track.cast(x.unsqueeze(-1), y.unsqueeze(-1), a, self.max_length)
 
     def _ray_angles(self, h: Tensor) -> Tensor:
@@ -271,7 +273,7 @@ class CarEnv(EnvBase):
         perturbed ones (``[*B, 10]``: the true and the noisy rays are cast together)."""
         a = h.unsqueeze(-1) + self.radar_angles
         if self.angle_noise > 0:
-            noise = torch.randn(a.shape, generator=self.generator, device=a.device)
+            noise = rng.randn(a.shape, self.generator, device=a.device)
             a = torch.cat([a, a + noise.mul_(constant(math.radians(self.angle_noise), a.dtype, a.device))], -1)
         return a
 
@@ -280,7 +282,7 @@ class CarEnv(EnvBase):
         true = lengths[..., :5]
         noisy = lengths[..., 5:] if self.angle_noise > 0 else true
         if self.distance_noise > 0:
-            noise = torch.randn(noisy.shape, generator=self.generator, device=noisy.device)
+            noise = rng.randn(noisy.shape, self.generator, device=noisy.device)
             noisy = noisy + noise.mul_(constant(self.distance_noise, noisy.dtype, noisy.device))
         return noisy, true
 
@@ -369,9 +371,7 @@ class CarEnv(EnvBase):
         return out
 
     def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self.generator.manual_seed(int(seed))
+        self.generator = rng.seeded(self.generator, seed)
 
     # -- filters ---------------------------------------------------------------------------------
     def state_space_model(self, kind: str = "radar") -> StateSpaceModel:
@@ -422,8 +422,8 @@ class ReadingPrior(nn.Module):
 
     def sample(self, shape, generator=None, observation: Tensor | None = None) -> Tensor:
         if observation is None:
-            return self.max_length * torch.rand((*shape, 1), generator=generator)
-        eps = torch.randn((*shape, 1), generator=generator, device=observation.device, dtype=observation.dtype)
+            return self.max_length * rng.rand((*shape, 1), generator)
+        eps = rng.randn((*shape, 1), generator, device=observation.device, dtype=observation.dtype)
         return observation.unsqueeze(-2) + self.sigma * eps
 
     def moments(self, batch_shape, observation: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -518,7 +518,7 @@ class LocalWallDynamics(nn.Module):
     def sample(self, particles: Tensor, control: Tensor, generator=None) -> Tensor:
         mean = self.mean(particles, control)
         sigma = self.covariance(control).to(mean.dtype).sqrt()                # [*B, 5, 1, 1]
-        eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        eps = rng.randn(mean.shape, generator, device=mean.device, dtype=mean.dtype)
         return mean + sigma * eps
 
 

@@ -61,6 +61,7 @@ from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
 import configs
+from torchpf import rng
 from torchpf.models import (
     GaussianPrior,
     LinearGaussianDynamics,
@@ -308,7 +309,7 @@ class GridNavEnv(EnvBase):
         shape = self.batch_size
         idle, steps = idle.reshape(shape), steps + 1
         action = action_index(tensordict.get("action"), self.num_actions, len(shape))
-        noise = torch.randn(pos.shape, generator=self.generator, device=pos.device)
+        noise = rng.randn(pos.shape, self.generator, device=pos.device)
         pos = pos + self.displacements[action] + self.process_sigma * noise
 
         outside = ((pos < self.lo) | (pos > self.hi)).any(-1)
@@ -341,6 +342,4 @@ class GridNavEnv(EnvBase):
                           batch_size=shape, device=self.device)
 
     def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self.generator.manual_seed(int(seed))
+        self.generator = rng.seeded(self.generator, seed)

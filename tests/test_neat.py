@@ -38,8 +38,6 @@ TINY = [*SMALL, "--seed", "4"]
 TIMING = {"wall_s", "seconds_per_generation", "first_generation", "generations_run"}
 # no noise anywhere and no filter: nothing random in the env, so runs side by side are exact on any torchpf
 NOISELESS = ["--angle-noise", "0", "--distance-noise", "0", "--retest-angle-noise", "0", "--retest-distance-noise", "0"]
-needs_blocks = pytest.mark.skipif(not hasattr(torchpf, "BlockGenerators"),
-                                  reason="torchpf.BlockGenerators (a generator per block of rows) not there yet")
 
 # ------------------------------------------------------------------------------------------------
 # helpers
@@ -710,7 +708,6 @@ def test_seeds_kill_and_resume_equals_uninterrupted_with_the_filter(tmp_path, mo
         same_run(tmp_path / "part" / f"seed-{k}", tmp_path / "full" / f"seed-{k}", ignore=TIMING)
 
 
-@needs_blocks
 def test_seeds_side_by_side_with_noise_and_the_filter_equal_their_runs_alone(tmp_path):
     flags = [*SMALL, "--generations", "3", "--filter", "pf", "--angle-noise", "20", "--distance-noise", "50"]
     tn.main(["--out", str(tmp_path / "multi"), *flags, "--seeds", "4", "5", "6"])
@@ -719,23 +716,25 @@ def test_seeds_side_by_side_with_noise_and_the_filter_equal_their_runs_alone(tmp
         same_run(tmp_path / "multi" / f"seed-{k}", tmp_path / f"alone-{k}")
 
 
-def test_side_by_side_returns_per_seed_exact_with_block_generators_else_equal_in_distribution():
-    """Without ``torchpf.BlockGenerators`` the batch has one noise stream (the env draws every car's noise in
-    one call from ``env.generator``, the filter every cloud's from its generator), so a seed's cars cannot get
-    the draws they get alone; they get draws of the same distribution. Paired by genome, the returns side by
-    side and alone are then centred on each other and strongly correlated (a genome's own driving dominates)."""
-    from scipy import stats
-
-    seeds, configs_ = [3, 4, 5, 6, 7, 8], [ns.load_config() for _ in range(6)]
+@pytest.mark.parametrize("filter_name, pf_model, pop", [("none", "radar", 16), ("pf", "radar", 16),
+                                                          ("pf", "pose", 6)])
+def test_side_by_side_returns_and_poses_per_seed_equal_those_alone(filter_name, pf_model, pop):
+    """Each seed's block of cars has its own generators (``torchpf.BlockGenerators``) for the env's noise and the
+    filter's draws, so its returns and trajectories side by side are bit for bit those of its cars alone; one
+    stream for the whole batch (the first seed's) gives other draws, and other returns."""
+    seeds, configs_ = [3, 4, 5], [ns.load_config() for _ in range(3)]
     for config in configs_:
-        config.pop_size = 16
+        config.pop_size = pop
     groups = [list(neat.Population(config, seed=k).population.values()) for k, config in zip(seeds, configs_)]
-    evaluator = nb.Evaluator("pf", "default", 20.0, 50.0, 2, 40, 30.0)
-    side = torch.cat([r.mean(1) for r, _ in evaluator.returns(groups, configs_[0], seeds)])
-    alone = torch.cat([evaluator.returns([g], c, [k])[0][0].mean(1) for g, c, k in zip(groups, configs_, seeds)])
-    if hasattr(torchpf, "BlockGenerators"):
-        assert torch.equal(side, alone)
-        return
-    assert not torch.equal(side, alone)
-    assert stats.wilcoxon(side.numpy(), alone.numpy()).pvalue > 0.01
-    assert stats.spearmanr(side.numpy(), alone.numpy()).statistic > 0.6
+    evaluator = nb.Evaluator(filter_name, "default", 20.0, 50.0, 2, 40, 30.0, pf_model=pf_model)
+    side = evaluator.returns(groups, configs_[0], seeds, record_pose=True)
+    for (returns, poses), group, config, k in zip(side, groups, configs_, seeds):
+        [(alone, alone_poses)] = evaluator.returns([group], config, [k], record_pose=True)
+        assert torch.equal(returns, alone) and torch.equal(poses, alone_poses)
+    blocks = nb.seed_blocks
+    try:  # the whole batch on the first seed's streams: the second seed's cars drive other noise
+        nb.seed_blocks = lambda env, seeds_, sizes: nb.seed_env(env, seeds_[0])
+        one_stream = evaluator.returns(groups, configs_[0], seeds, record_pose=True)
+    finally:
+        nb.seed_blocks = blocks
+    assert not any(torch.equal(mixed[1], own[1]) for mixed, own in zip(one_stream[1:], side[1:]))

@@ -7,16 +7,20 @@
   them online inside :class:`ParticleFilterTransform` (``fit_noise=``).
 * :class:`ParticleFilterTransform`, :class:`KalmanFilterTransform` - TorchRL transforms;
   :func:`seed_filters` seeds every filter inside an env.
+* :class:`BlockGenerators` (:mod:`torchpf.rng`) - a generator per block of rows: independent runs share
+  one batch and each draws what it draws alone.
 """
 
-from torchpf import models, resampling
+from torchpf import models, resampling, rng
 from torchpf.filter import FilterState, ParticleFilter
 from torchpf.fit import OnlineNoiseFit, fit_noise
 from torchpf.kalman import KalmanFilter, KalmanState
 from torchpf.resampling import effective_sample_size
+from torchpf.rng import BlockGenerators
 from torchpf.transforms import KalmanFilterTransform, ParticleFilterTransform, seed_filters
 
 __all__ = [
+    "BlockGenerators",
     "FilterState",
     "KalmanFilter",
     "KalmanFilterTransform",
@@ -28,5 +32,6 @@ __all__ = [
     "fit_noise",
     "models",
     "resampling",
+    "rng",
     "seed_filters",
 ]

@@ -48,6 +48,7 @@ import torch
 from torch import Tensor, nn
 
 from torchpf import resampling as _resampling
+from torchpf import rng
 from torchpf.models import StateSpaceModel
 
 GRADIENT_MODES = (None, "stop_gradient", "soft")
@@ -252,7 +253,8 @@ class ParticleFilter(nn.Module):
         if observation is not None:
             self._check_observation(observation, state.log_weights)
             obs_rows = observation.reshape(batch_shape.numel(), *observation.shape[len(batch_shape):])[rows]
-        fresh = self.init((rows.numel(),), observation=obs_rows, generator=generator)
+        fresh = self.init((rows.numel(),), observation=obs_rows,
+                          generator=rng.select(generator, rows, batch_shape.numel()))
 
         def merge(old: Tensor, new: Tensor) -> Tensor:
             flat = old.reshape(batch_shape.numel(), *old.shape[len(batch_shape):]).clone()
@@ -272,7 +274,8 @@ class ParticleFilter(nn.Module):
         if observation is not None:
             self._check_observation(observation, state.log_weights)
         failed, control = self._failed_controls(control, state.log_weights.shape[:-1])
-        chunks = self._chunks(state, observation, control)
+        # Chunks draw chunk by chunk; blocks of rows with their own generators draw block by block.
+        chunks = None if isinstance(generator, rng.BlockGenerators) else self._chunks(state, observation, control)
         if chunks is not None:
             new = self._step_in_chunks(state, chunks, generator)
         else:
@@ -312,9 +315,9 @@ class ParticleFilter(nn.Module):
         rows = rows.reshape(*rows.shape, *([1] * (len(batch_shape) - rows.dim()))).expand(batch_shape)
         return rows, torch.where(finite, control, torch.zeros_like(control))
 
-    def _maybe_resample(self, state: FilterState, generator: torch.Generator | None) -> tuple[FilterState, bool]:
-        """The state with its rows below the ESS threshold resampled, and whether every row now has
-        exactly uniform gradient-free weights.
+    def _maybe_resample(self, state: FilterState, generator) -> tuple[FilterState, bool | Tensor]:
+        """The state with its rows below the ESS threshold resampled, and the rows that now have exactly
+        uniform gradient-free weights: ``True`` (every row), ``False`` (none) or a mask ``[*B]``.
 
         Only the rows that need it are drawn for (the scheme's random draws are theirs alone), the same
         way in every gradient mode, so that ``"stop_gradient"`` and ``None`` give the same forward pass
@@ -335,11 +338,12 @@ class ParticleFilter(nn.Module):
             # Gradient-free, some rows: gather the clouds of those rows alone, copy the others.
             particles = _resample_rows(state.particles, rows, drawn)
             log_weights = torch.where(need.unsqueeze(-1), -math.log(self.num_particles), state.log_weights)
-            return FilterState(particles, log_weights, state.log_evidence, state.collapses), False
+            return FilterState(particles, log_weights, state.log_evidence, state.collapses), need
         ancestors = drawn if rows is None else _with_identity(drawn, rows, need)
         log_weights = self._resampled_log_weights(state.log_weights, ancestors, need)
         particles = _gather_particles(state.particles, ancestors)
-        uniform = rows is None and not log_weights.requires_grad and self.gradient != "soft"
+        exact = not log_weights.requires_grad and self.gradient != "soft"
+        uniform = (True if rows is None else need) if exact else False
         return FilterState(particles, log_weights, state.log_evidence, state.collapses), uniform
 
     def _soft_proposal(self, log_weights: Tensor) -> Tensor:
@@ -363,7 +367,8 @@ class ParticleFilter(nn.Module):
             scheme = self._resample_weights
         if rows is None:
             return scheme(weights, generator)
-        return scheme(weights.reshape(-1, weights.shape[-1]).index_select(0, rows), generator)
+        flat = weights.reshape(-1, weights.shape[-1])
+        return scheme(flat.index_select(0, rows), rng.select(generator, rows, flat.shape[0]))
 
     def _resampled_log_weights(self, log_weights: Tensor, ancestors: Tensor, need: Tensor) -> Tensor:
         """The log-weights after resampling: ``-log N``, reweighted by soft resampling's ``w / q`` or
@@ -379,16 +384,18 @@ class ParticleFilter(nn.Module):
             new = -math.log(n)
         return torch.where(need.unsqueeze(-1), new, log_weights)
 
-    def _predict_and_weight(self, state: FilterState, uniform: bool, observation: Tensor | None,
+    def _predict_and_weight(self, state: FilterState, uniform: bool | Tensor, observation: Tensor | None,
                             control, generator: torch.Generator | None) -> FilterState:
         particles = self.model.propagate(state.particles, control, generator=generator)
         if observation is None:
             return FilterState(particles, *state[1:], state.weights, state.ess)
         return self._update(state._replace(particles=particles), observation, uniform=uniform)
 
-    def _update(self, state: FilterState, observation: Tensor, uniform: bool) -> FilterState:
-        """``uniform``: every row's log-weights are exactly ``-log N`` with no gradient (just resampled),
-        so ``log w + log p(z | s)`` need not be formed: only the evidence increment shifts."""
+    def _update(self, state: FilterState, observation: Tensor, uniform: bool | Tensor) -> FilterState:
+        """``uniform``: the rows whose log-weights are exactly ``-log N`` with no gradient (just resampled):
+        ``True`` (every row), ``False`` (none) or a mask ``[*B]``. Their ``log w + log p(z | s)`` is not
+        formed: only their evidence increment shifts. Each row's result depends on its own flag and values
+        alone, on either path, so a row gives the same bits whatever the other rows of the batch hold."""
         particles, lw = state.particles, state.log_weights
         ll = self.model.log_likelihood(observation.to(particles.dtype), particles)
         if ll.shape != lw.shape:
@@ -398,22 +405,29 @@ class ParticleFilter(nn.Module):
             # Fast path: one logsumexp. A finite normaliser proves there is no NaN / +inf / all -inf;
             # and since the weights sum to 1, increment <= max log-likelihood, so increment >= floor
             # proves that no row collapsed.
-            shift = -math.log(self.num_particles) if uniform else 0.0
-            joint = ll if uniform else lw + ll
-            lse = self._log_normaliser(joint, floor - shift)
+            joint, shift = self._joint(lw, ll, uniform)
+            lse = self._log_normaliser(joint, floor - (shift.unsqueeze(-1) if isinstance(shift, Tensor) else shift))
             if lse is not None:
-                new_lw = joint - lse if uniform else joint.sub_(lse)  # in place only on the filter's own tensor
-                increment = lse.squeeze(-1) + shift if uniform else lse.squeeze(-1)
+                new_lw = joint - lse if uniform is True else joint.sub_(lse)  # in place only on the filter's own
+                increment = lse.squeeze(-1) if uniform is False else lse.squeeze(-1) + shift
                 return _with_derived(particles, new_lw, state.log_evidence + increment, state.collapses)
         # NaN (and +inf) likelihoods count as impossible; the safe value keeps gradients NaN-free.
         bad = torch.isnan(ll) | (ll == math.inf)
         ll = torch.where(bad, torch.full_like(ll, -math.inf), ll)
-        joint = lw + ll
-        increment = torch.logsumexp(joint, dim=-1)
-        collapsed = ~torch.isfinite(increment) | ~(ll.detach().amax(-1) >= floor)
-        safe_inc = torch.where(collapsed, torch.zeros_like(increment), increment)
-        new_lw = torch.where(collapsed.unsqueeze(-1), lw, joint - safe_inc.unsqueeze(-1))
-        return _with_derived(particles, new_lw, state.log_evidence + safe_inc, state.collapses + collapsed.long())
+        joint, shift = self._joint(lw, ll, uniform)
+        lse = torch.logsumexp(joint, dim=-1)
+        collapsed = ~torch.isfinite(lse) | ~(ll.detach().amax(-1) >= floor)
+        safe_lse = torch.where(collapsed, torch.zeros_like(lse), lse)
+        new_lw = torch.where(collapsed.unsqueeze(-1), lw, joint - safe_lse.unsqueeze(-1))
+        increment = safe_lse if uniform is False else torch.where(collapsed, torch.zeros_like(lse), lse + shift)
+        return _with_derived(particles, new_lw, state.log_evidence + increment, state.collapses + collapsed.long())
+
+    def _joint(self, lw: Tensor, ll: Tensor, uniform: bool | Tensor) -> tuple[Tensor, float | Tensor]:
+        """``(log w + log p(z | s), or log p(z | s) alone in the uniform rows; -log N in those rows, else 0)``."""
+        shift = -math.log(self.num_particles)
+        if isinstance(uniform, Tensor):
+            return torch.where(uniform.unsqueeze(-1), ll, lw + ll), uniform.to(ll.dtype) * shift
+        return (ll, shift) if uniform else (lw + ll, 0.0)
 
     def _collapse_floor(self, dtype: torch.dtype) -> float:
         if self.collapse_log_likelihood is not None:
@@ -469,18 +483,17 @@ class ParticleFilter(nn.Module):
         outer = batch[: self._env_dims(batch)]
         flat = [t.reshape(outer.numel(), *t.shape[len(outer):]) for t in state]
         out = [_empty_like_layout(t) for t in (*flat, flat[1], flat[2])]  # the stored fields, weights, ess
-        sources, uniform, start = [], True, 0
+        sources, start = [], 0
         for chunk, _, _ in chunks:
             rows = slice(start, start + chunk.log_weights.shape[0])
-            resampled, flag = self._maybe_resample(chunk, generator)
-            uniform &= flag
+            resampled, uniform = self._maybe_resample(chunk, generator)
             if resampled is not chunk:  # park the resampled rows in the new state's tensors
                 out[0][rows].copy_(resampled.particles)
                 out[1][rows].copy_(resampled.log_weights)
                 resampled = FilterState(out[0][rows], out[1][rows], *chunk[2:])
-            sources.append((rows, resampled))
+            sources.append((rows, resampled, uniform))
             start = rows.stop
-        for (rows, source), (_, observation, control) in zip(sources, chunks):
+        for (rows, source, uniform), (_, observation, control) in zip(sources, chunks):
             new = self._predict_and_weight(source, uniform, observation, control, generator)
             for buffer, value in zip(out, (*new, *_derived(new))):
                 buffer[rows].copy_(value)

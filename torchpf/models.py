@@ -41,6 +41,8 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
+from torchpf import rng
+
 LOG_2PI = math.log(2.0 * math.pi)
 
 
@@ -72,7 +74,7 @@ def wrap_angle(a: Tensor) -> Tensor:
 
 
 def _randn(shape, like: Tensor, generator: torch.Generator | None) -> Tensor:
-    return torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
+    return rng.randn(shape, generator, device=like.device, dtype=like.dtype)
 
 
 def particle_layout(shape: Sequence[int], like: Tensor, generator: torch.Generator | None = None,
@@ -85,7 +87,7 @@ def particle_layout(shape: Sequence[int], like: Tensor, generator: torch.Generat
     """
     *batch, n, d = shape
     if noise:
-        t = torch.randn((*batch, d, n), generator=generator, device=like.device, dtype=like.dtype)
+        t = rng.randn((*batch, d, n), generator, device=like.device, dtype=like.dtype)
     else:
         t = torch.empty((*batch, d, n), device=like.device, dtype=like.dtype)
     return t.transpose(-1, -2)

@@ -27,6 +27,8 @@ import math
 import torch
 from torch import Tensor
 
+from torchpf import rng
+
 SCHEMES = ("systematic", "stratified", "multinomial", "residual")
 
 
@@ -99,7 +101,7 @@ def _indices_from_counts_end(ends: Tensor) -> Tensor:
 
 
 def _uniform(shape, device, generator) -> Tensor:
-    return torch.rand(shape, generator=generator, device=device, dtype=torch.float64)
+    return rng.rand(shape, generator, device=device, dtype=torch.float64)
 
 
 # The systematic offset is drawn in [0, 1) and used as v = (1 - u) * (1 - 2^-53), in (0, 1): a
@@ -141,7 +143,7 @@ def _multinomial_draws(weights: Tensor, num: int, generator) -> Tensor:
     total = flat.sum(-1, keepdim=True)
     empty = ~(total > 0) | ~torch.isfinite(total)
     flat = torch.where(empty, torch.ones_like(flat), flat)
-    idx = torch.multinomial(flat, num, replacement=True, generator=generator)
+    idx = rng.multinomial(flat, num, replacement=True, generator=generator)
     return idx.reshape(*weights.shape[:-1], num)
 
 

@@ -30,6 +30,8 @@ What lives where:
   global RNG (``torch.manual_seed`` reproduces it); ``seed=`` or :meth:`set_seed` gives it its own
   ``torch.Generator``, saved by ``state_dict()`` (as extra state). ``TransformedEnv.set_seed``
   seeds only the base env: :func:`seed_filters` seeds every filter inside an env or a ``Compose``.
+  A :class:`torchpf.rng.BlockGenerators` as ``transform.generator`` gives each block of env rows its
+  own generator (independent runs sharing one batch, each drawing what it draws alone).
 
 A normalising transform (``ObservationNorm``, ``VecNorm``) placed *before* the filter on the key it
 reads or writes triggers a warning: the filter needs raw readings; put the normaliser after it.
@@ -59,6 +61,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, ObservationNorm, Transform, TransformedEnv, VecNorm, VecNormV2
 from torchrl.envs.batched_envs import BatchedEnvBase
 
+from torchpf import rng
 from torchpf.filter import FilterState, ParticleFilter
 from torchpf.fit import OnlineNoiseFit
 from torchpf.kalman import KalmanFilter, KalmanState, check_model
@@ -240,9 +243,7 @@ class _FilterTransform(Transform):
     def clone(self):
         copy = super().clone()
         copy._forget()
-        if self.generator is not None:  # its own generator, in the same state
-            copy.generator = torch.Generator(device=self.generator.device)
-            copy.generator.set_state(self.generator.get_state())
+        copy.generator = rng.copy_generator(self.generator)  # its own generator, in the same state
         return copy
 
     # -- seeding ---------------------------------------------------------------------------------
@@ -260,18 +261,28 @@ class _FilterTransform(Transform):
     def _generator(self, device: torch.device) -> torch.Generator | None:
         gen = self.generator
         if gen is not None and not _same_device(gen, device):  # first use on another device: same seed there
+            if isinstance(gen, rng.BlockGenerators):
+                raise ValueError(f"the filter's BlockGenerators are on {gen.device}, its readings on {device}: "
+                                 "give it generators on the readings' device")
             gen = self.generator = torch.Generator(device=device).manual_seed(self._seed)
         return gen
 
     def get_extra_state(self) -> dict:
         gen = self.generator
-        return {"seed": self._seed, "generator": None if gen is None else gen.get_state(),
-                "device": None if gen is None else str(gen.device)}
+        state = {"seed": self._seed, "generator": None if gen is None else gen.get_state(),
+                 "device": None if gen is None else str(gen.device)}
+        if isinstance(gen, rng.BlockGenerators):  # a state per block, and the blocks' sizes
+            state["block_sizes"] = list(gen.sizes)
+        return state
 
     def set_extra_state(self, state: dict) -> None:
         self._seed = state["seed"]
         if state["generator"] is None:
             self.generator = None
+        elif "block_sizes" in state:
+            gens = [torch.Generator(device=state["device"]) for _ in state["block_sizes"]]
+            self.generator = rng.BlockGenerators(gens, state["block_sizes"])
+            self.generator.set_state(state["generator"])
         else:
             self.generator = torch.Generator(device=state["device"])
             self.generator.set_state(state["generator"])
@@ -402,7 +413,8 @@ class _FilterTransform(Transform):
         flat_obs = _shaped(observation, (n_env * per_env, *observation.shape[len(batch) + len(inner):]))
         filter_rows = rows if not len(inner) else (
             rows.unsqueeze(-1) * per_env + torch.arange(per_env, device=rows.device)).reshape(-1)
-        fresh = flt.init((k * per_env,), observation=flat_obs.index_select(0, filter_rows), generator=generator)
+        fresh = flt.init((k * per_env,), observation=flat_obs.index_select(0, filter_rows),
+                         generator=rng.select(generator, filter_rows, n_env * per_env))
 
         def place(key, value: Tensor, shape) -> None:  # [k * per_env, ...] -> [*B, *shape], zeros elsewhere
             value = _shaped(value, (k, *shape))

@@ -7,8 +7,7 @@ are a block of consecutive rows. Each seed draws its own env seed per evaluation
 alone does, and its block of cars is given its own noise: with one seed, ``env.set_seed(s)`` and the
 filter's generator seeded with ``s + 1``; with several, one ``torch.Generator`` per block for the env and
 for the filter (``torchpf.BlockGenerators``), so that each block draws exactly what an env of that block
-alone draws. A torchpf without ``BlockGenerators`` gives the whole batch the first seed's stream instead:
-each seed's run then has the distribution of its run alone, not its draws (a warning says so).
+alone draws: each seed's run is the run of that seed alone, bit for bit.
 
 :class:`SeedRun` is one seed's run (its directory, population, history and own RNGs; :class:`GenerationLog`
 writes its history and checkpoints) and :func:`evolve` runs the seeds' neat-python populations side by side,
@@ -18,7 +17,6 @@ one batched evaluation per generation.
 from __future__ import annotations
 
 import time
-import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -62,22 +60,17 @@ def seed_env(env, seed: int) -> None:
 
 def seed_blocks(env, seeds: list[int], sizes: list[int]) -> None:
     """Seed block ``k`` of ``sizes[k]`` consecutive cars of ``env`` as :func:`seed_env` seeds an env of that
-    block alone with ``seeds[k]`` (see the module docstring for a torchpf without ``BlockGenerators``)."""
+    block alone with ``seeds[k]``."""
     from torchpf.transforms import ParticleFilterTransform
 
-    blocks = getattr(torchpf, "BlockGenerators", None)
+    if len(seeds) == 1:
+        return seed_env(env, seeds[0])
     device = env.device if env.device is not None else torch.device("cpu")
     base = env.base_env if hasattr(env, "base_env") else env
-    if len(seeds) == 1 or blocks is None:
-        if len(seeds) > 1:  # once per process: always from the same line of Evaluator.returns
-            warnings.warn("this torchpf has no BlockGenerators: the seeds' cars share one noise stream, so each "
-                          "seed's run matches its run alone in distribution only", RuntimeWarning, stacklevel=2)
-        if not isinstance(base.generator, torch.Generator):  # blocks given before: one generator again
-            base.generator = torch.Generator(device=device)
-        return seed_env(env, seeds[0])
 
     def generators(offset):
-        return blocks([torch.Generator(device=device).manual_seed(int(s) + offset) for s in seeds], sizes)
+        return torchpf.BlockGenerators([torch.Generator(device=device).manual_seed(int(s) + offset) for s in seeds],
+                                       sizes)
 
     base.generator = generators(0)
     for t in env.modules():
