@@ -17,7 +17,10 @@ that block alone makes; the calls go one block after another (torch has no batch
 is one draw per block, not one per row.
 
 Draws for some rows only (the rows that resample, or that reset) take :meth:`BlockGenerators.select` of those
-flat rows, which counts how many of them fall in each block.
+flat rows, which counts how many of them fall in each block. A block stays exact as long as what is drawn for
+it does not depend on the other blocks: ``GridNavEnv`` and ``CarEnv`` draw readings for every row on any
+reset, so a partial reset of some rows of one block draws for the others too (the filter transforms draw
+only for the reset rows).
 
 Example::
 
