@@ -18,9 +18,10 @@ seed: 0
 retest_angle_noise: 30.0     # deg
 retest_distance_noise: 75.0  # px
 retest_episodes: 20
-# the sweep (python -m trainers.experiments neat-sweep): every filter at every (angle deg, distance px)
-# noise level over the paper's range (angle 0-20 deg, distance 0-50 px), for every seed
+# the sweep (trainers.experiments.neat_sweep, and the reproduction's neat stage): every arm at every
+# (angle deg, distance px) noise level over the paper's range (angle 0-20 deg, distance 0-50 px), each
+# arm's seeds side by side
 sweep:
   noise_levels: [[0, 0], [10, 25], [20, 50]]
-  filters: [none, pf]
+  filters: [none, pf, pose]  # pf: the filter of pf_model (one per radar); pose: Monte Carlo localisation
   seeds: [0, 1, 2]

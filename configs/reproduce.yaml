@@ -2,15 +2,17 @@
 # from --seed; null: the trainer's own compare or sweep grid), `filters` (null: the grid's), for NEAT
 # `levels` ([angle deg, distance px] pairs; null: the grid's), and `flags`
 # passed to every unit of the stage (flag: value; a list is several words, an empty list a bare switch).
-# `paper` passes nothing, so every trainer runs its own config's defaults.
+# `paper` runs every trainer at its own config's defaults, with enough seeds to decide: the grids' arms
+# and levels, NEAT's three arms side by side per level.
 stages: [qtable, sweep, neat, dqn]
 scales:
   paper:
-    description: the paper's scale (hours on 2 CPU cores)
-    qtable: {}
-    sweep: {}
-    neat: {}
-    dqn: {}
+    description: the paper's scale, with 10 seeds per Q-learning arm, 5 per sweep point, 20 per NEAT arm and level
+      and 5 per DQN arm (hours on 2 CPU cores)
+    qtable: {seeds: 10}
+    sweep: {seeds: 5}
+    neat: {seeds: 20}
+    dqn: {seeds: 5}
   medium:
     description: the paper's Q-learning with 3 seeds, the sweep without the particle filter (it matched the
       Kalman filter at 10x the cost), NEAT as in the paper, a short DQN

@@ -22,7 +22,6 @@ from neat.genes import DefaultConnectionGene, DefaultNodeGene
 from neat.graphs import feed_forward_layers
 
 import configs
-import torchpf
 from tests.cli_exit import expect_one_line_exit
 from trainers import experiments
 from trainers import feed_forward as ff
@@ -603,23 +602,42 @@ def test_cli_errors_are_one_line_exit_2_in_a_subprocess(tmp_path, flags):
 # ------------------------------------------------------------------------------------------------
 
 
-def test_sweep_runs_every_filter_and_level_and_reuses_finished_units(tmp_path):
+def test_sweep_runs_every_arm_and_level_with_the_seeds_side_by_side_and_reuses_finished_units(tmp_path):
     out = tmp_path / "sweep"
-    flags = ["--generations", "1", "--max-steps", "8", "--pop-size", "4", "--episodes-per-genome", "1",
+    flags = ["--generations", "2", "--max-steps", "8", "--pop-size", "4", "--episodes-per-genome", "1",
              "--retest-episodes", "2"]
-    summary = experiments.neat_sweep(out, seeds=[0], levels=[[5, 10]], filters=["none", "pf"], flags=flags,
-                                     progress=False)
-    assert {u["status"] for u in summary["units"].values()} == {"done"}
-    assert [(r["level"], r["filter"], r["runs"]) for r in summary["table"]] == [("5/10", "none", 1), ("5/10", "pf", 1)]
+    arms = ["none", "pf", "pose"]
+
+    def sweep():
+        return experiments.neat_sweep(out, seeds=[0, 1], levels=[[5, 10]], filters=arms, flags=flags, progress=False)
+
+    summary = sweep()
+    assert {u["status"] for u in summary["units"].values()} == {"done"} and len(summary["units"]) == 3
+    assert [(r["level"], r["filter"], r["runs"], r["failed"]) for r in summary["table"]] == [
+        ("5/10", arm, 2, 0) for arm in arms]
     row = summary["table"][0]
-    metrics = read_json(out / "none-a5-d10-s0" / "metrics.json")
-    assert row["retest_higher"]["mean"] == metrics["retest"]["higher"]["mean"] and row["higher_noise"] == [30, 75]
-    assert read_json(out / "pf-a5-d10-s0" / "config.json")["filter"] == "pf"
+    metrics = [read_json(out / "none-a5-d10" / f"seed-{k}" / "metrics.json") for k in (0, 1)]
+    assert row["retest_higher"]["mean"] == pytest.approx(sum(m["retest"]["higher"]["mean"] for m in metrics) / 2)
+    assert row["higher_noise"] == [30, 75]
+    for arm, model in (("pf", "radar"), ("pose", "pose")):
+        config = read_json(out / f"{arm}-a5-d10" / "seed-1" / "config.json")
+        assert (config["filter"], config["pf_model"], config["seed"]) == ("pf", model, 1)
     for name in ("sweep.json", "fitness-a5-d10.png", "retest.png"):
         assert (out / name).is_file(), name
-    again = experiments.neat_sweep(out, seeds=[0], levels=[[5, 10]], filters=["none", "pf"], flags=flags,
-                                   progress=False)
+    again = sweep()
     assert {u["status"] for u in again["units"].values()} == {"reused"} and again["table"] == summary["table"]
+    # one seed's run lost its last file: the unit resumes the seeds' run from their checkpoints, which evolves
+    # nothing again (only the winners' re-tests, which draw what they drew) and gives the same numbers
+    runs = [out / "pf-a5-d10" / f"seed-{k}" for k in (0, 1)]
+    before = [(history(run), read_json(run / "metrics.json")) for run in runs]
+    (runs[1] / "metrics.json").unlink()
+    resumed = sweep()
+    assert resumed["units"]["neat/pf-a5-d10"]["status"] == "done" and resumed["table"] == summary["table"]
+    for run, (hist, metrics) in zip(runs, before):
+        again = read_json(run / "metrics.json")
+        assert history(run) == hist and again["generations_run"] == 0
+        assert {k: v for k, v in again.items() if k not in TIMING} == {
+            k: v for k, v in metrics.items() if k not in TIMING}
 
 
 # ------------------------------------------------------------------------------------------------

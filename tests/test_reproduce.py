@@ -40,7 +40,11 @@ def test_every_unit_ran_and_is_recorded(tiny):
     for u in recorded.values():
         assert u["status"] in ("done", "failed")
         if u["status"] == "done":
-            assert (out / u["out"] / "metrics.json").is_file()
+            runs = [out / u["out"]] if u["seeds"] is None else [out / u["out"] / f"seed-{k}" for k in u["seeds"]]
+            assert all((run / "metrics.json").is_file() for run in runs)
+    neat = [u for u in recorded.values() if u["meta"]["stage"] == "neat"]  # every arm's seeds side by side
+    assert sorted((u["meta"]["level"], u["meta"]["filter"], tuple(u["seeds"])) for u in neat) == [
+        (lv, f, (0,)) for lv in ("0/0", "20/50") for f in ("none", "pf", "pose")]
     assert all(u["status"] == "done" for u in recorded.values() if u["meta"]["stage"] in ("qtable", "sweep"))
 
 
@@ -78,6 +82,12 @@ def test_claims_carry_their_data_and_verdicts(tiny):
         success["a"]["mean"] - success["b"]["mean"])
     assert claims["qtable.late_cv"]["higher_is_better"] is False
     assert claims["qtable.early_cv"]["a"]["arm"] == "none"  # the paper's text: the unfiltered CV is the higher
+    # NEAT: the per-radar filter and the pose filter, each against no filter, from the per-seed runs of the units
+    for arm, suffix in (("pf", ""), ("pose", ".pose")):
+        best = claims[f"neat.best{suffix}@20 deg / 50 px"]
+        assert (best["a"]["arm"], best["b"]["arm"], best["a"]["n"], best["b"]["n"]) == (arm, "none", 1, 1)
+        seed0 = json.loads((out / "neat" / f"{arm}-a20-d50" / "seed-0" / "metrics.json").read_text())
+        assert best["a"]["mean"] == pytest.approx(seed0["best"])
 
 
 def test_figures_exist_and_are_pngs(tiny):

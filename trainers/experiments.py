@@ -27,13 +27,15 @@ TRAINERS = ("qtable", "neat", "dqn")
 
 @dataclass
 class Unit:
-    """One trainer run: ``python -m trainers.<trainer> <argv> --out <out>``."""
+    """One trainer run: ``python -m trainers.<trainer> <argv> --out <out>``. With ``seeds``, the run of several
+    seeds side by side (the trainer's ``--seeds``): each seed's run directory is ``out/seed-<k>``."""
 
     name: str
     trainer: str
     argv: list[str]
     out: Path
     meta: dict = field(default_factory=dict)  # what the report needs to place the unit (arm, seed, noise)
+    seeds: list[int] | None = None
 
     def __post_init__(self):
         if self.trainer not in TRAINERS and not all(part.isidentifier() for part in self.trainer.split(".")):
@@ -45,18 +47,27 @@ class Unit:
     def module(self) -> str:
         return f"trainers.{self.trainer}" if self.trainer in TRAINERS else self.trainer
 
+    def runs(self) -> list[tuple[dict, Path]]:
+        """``(meta, run directory)`` of each run the unit makes: itself, or one per seed (``meta["seed"]`` its seed)."""
+        if self.seeds is None:
+            return [(self.meta, self.out)]
+        return [(self.meta | {"seed": k}, self.out / f"seed-{k}") for k in self.seeds]
+
 
 def run_unit(unit: Unit) -> dict:
-    """Run (or reuse, or resume) one unit in this process; its output goes to ``out/unit.log``."""
-    run = RunDir(unit.out)
-    if run.finished():
-        return {"status": "reused", "error": None, "metrics": run.read_json(METRICS), "wall_s": 0.0}
+    """Run (or reuse, or resume) one unit in this process; its output goes to ``out/unit.log``. The metrics are
+    the run's, or ``{seed: metrics}`` for a unit of several seeds."""
+    runs = [RunDir(path) for _, path in unit.runs()]
+    if all(run.finished() for run in runs):
+        metrics = [run.read_json(METRICS) for run in runs]
+        return {"status": "reused", "error": None, "wall_s": 0.0,
+                "metrics": metrics[0] if unit.seeds is None else dict(zip(unit.seeds, metrics))}
     main = importlib.import_module(unit.module).main
     unit.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     with open(unit.out / "unit.log", "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-        argv = ["--resume", str(unit.out)] if run.has_checkpoint() else [*unit.argv, "--out", str(unit.out),
-                                                                         "--overwrite"]
+        resume = any(run.has_checkpoint() for run in runs)
+        argv = ["--resume", str(unit.out)] if resume else [*unit.argv, "--out", str(unit.out), "--overwrite"]
         print(f"$ python -m {unit.module} {' '.join(argv)}", flush=True)
         metrics = main(argv)
     return {"status": "done", "error": None, "metrics": metrics, "wall_s": time.perf_counter() - start}
@@ -148,7 +159,13 @@ def unit_metrics(unit: Unit) -> dict:
     return RunDir(unit.out).read_json(METRICS)
 
 
-__all__ = ["Unit", "run_unit", "run_units", "unit_metrics", "RunError"]
+def finished_runs(units: list[Unit], results: dict[str, dict] | None = None) -> list[tuple[dict, Path]]:
+    """``(meta, run directory)`` of every finished run of ``units`` (those of a unit that failed left out)."""
+    return [(meta, path) for u in units if results is None or results[u.name]["status"] != "failed"
+            for meta, path in u.runs() if RunDir(path).finished()]
+
+
+__all__ = ["Unit", "finished_runs", "run_unit", "run_units", "unit_metrics", "RunError"]
 
 
 # ---- qtable experiments
@@ -188,32 +205,40 @@ def qtable_sweep_units(out: Path | str, seeds: list[int] | None = None, filters:
 
 
 # ---- neat experiments
+NEAT_ARMS = {"none": ["--filter", "none"], "pf": ["--filter", "pf"], "pose": ["--filter", "pf", "--pf-model", "pose"]}
+
+
 def neat_sweep_units(out: Path | str, seeds: list[int] | None = None, levels: list[list[float]] | None = None,
                      filters: list[str] | None = None, flags: list[str] = ()) -> list[Unit]:
-    """NEAT with and without the filter over noise levels (the paper's NEAT figures): one unit per
-    ``(angle deg, distance px)`` level, filter and seed, ``out/<filter>-a<angle>-d<distance>-s<seed>``, each
-    ``python -m trainers.neat --filter F --angle-noise A --distance-noise D --seed S <flags>`` (its winner is
-    re-tested at the training noise and at the higher re-test noise). Defaults: ``sweep`` in ``configs/neat.yaml``."""
+    """NEAT with and without a filter over noise levels (the paper's NEAT figures): one unit per
+    ``(angle deg, distance px)`` level and arm, ``out/<arm>-a<angle>-d<distance>``, each the seeds side by side
+    in one batched env, ``python -m trainers.neat <arm> --angle-noise A --distance-noise D --seeds S1 S2 ...
+    <flags>``, each seed's run in ``seed-<k>/`` (equal to its ``--seed k`` run; its winner re-tested at the
+    training noise and at the higher re-test noise). Arms (``NEAT_ARMS``): ``none``, ``pf`` (the filter of
+    ``configs/neat.yaml``, one per radar) and ``pose`` (Monte Carlo localisation). Defaults: ``sweep`` in
+    ``configs/neat.yaml``."""
     import configs
 
     grid = configs.load("neat")["sweep"]
+    seeds = list(grid["seeds"] if seeds is None else seeds)
     units = []
     for a, d in levels or grid["noise_levels"]:
         for f in filters or grid["filters"]:
-            for s in grid["seeds"] if seeds is None else seeds:
-                tag = f"{f}-a{a:g}-d{d:g}-s{s}"
-                argv = ["--filter", f, "--angle-noise", str(a), "--distance-noise", str(d), "--seed", str(s),
-                        "--quiet", "--no-plots", *flags]
-                units.append(Unit(f"neat/{tag}", "neat", argv, Path(out) / tag,
-                                  {"stage": "neat", "level": f"{a:g}/{d:g}", "angle_noise": a, "distance_noise": d,
-                                   "filter": f, "seed": s}))
+            if f not in NEAT_ARMS:
+                raise ValueError(f"NEAT arm must be one of {sorted(NEAT_ARMS)}, got {f!r}")
+            tag = f"{f}-a{a:g}-d{d:g}"
+            argv = [*NEAT_ARMS[f], "--angle-noise", str(a), "--distance-noise", str(d),
+                    "--seeds", *map(str, seeds), "--quiet", "--no-plots", *flags]
+            units.append(Unit(f"neat/{tag}", "neat", argv, Path(out) / tag,
+                              {"stage": "neat", "level": f"{a:g}/{d:g}", "angle_noise": a, "distance_noise": d,
+                               "filter": f}, seeds=seeds))
     return units
 
 
 def neat_sweep_table(units: list[Unit], results: dict[str, dict] | None = None) -> list[dict]:
-    """Per noise level and filter, over the finished units' ``metrics.json``: the mean and t interval
+    """Per noise level and arm, over the finished runs' ``metrics.json``: the mean and t interval
     (``trainers.stats.mean_ci``) of the best and mean fitness at the last generation and of the winners'
-    re-test returns at the training and the higher noise. Units that failed are counted in ``failed``."""
+    re-test returns at the training and the higher noise. Runs that did not finish are counted in ``failed``."""
     from trainers.stats import mean_ci as _mean_ci
 
     def mean_ci(values):  # an interval over one run is None
@@ -222,13 +247,13 @@ def neat_sweep_table(units: list[Unit], results: dict[str, dict] | None = None) 
     groups: dict[tuple, dict] = {}
     for u in units:
         key = (u.meta["level"], u.meta["filter"])
-        group = groups.setdefault(key, {"level": key[0], "filter": key[1], "angle_noise": u.meta["angle_noise"],
-                                        "distance_noise": u.meta["distance_noise"], "metrics": [], "failed": 0})
-        ok = results is None or results[u.name]["status"] != "failed"
-        if ok and RunDir(u.out).finished():
-            group["metrics"].append(unit_metrics(u))
-        else:
-            group["failed"] += 1
+        groups.setdefault(key, {"level": key[0], "filter": key[1], "angle_noise": u.meta["angle_noise"],
+                                "distance_noise": u.meta["distance_noise"], "metrics": [],
+                                "failed": 0})["failed"] += len(u.runs())
+    for meta, path in finished_runs(units, results):
+        group = groups[(meta["level"], meta["filter"])]
+        group["metrics"].append(RunDir(path).read_json(METRICS))
+        group["failed"] -= 1
     rows = []
     for g in groups.values():
         ms = g.pop("metrics")
@@ -252,13 +277,13 @@ def neat_sweep(out: Path | str, seeds: list[int] | None = None, levels: list[lis
     units = neat_sweep_units(out, seeds, levels, filters, flags)
     results = run_units(units, workers=workers, address=address, progress=progress)
     table = neat_sweep_table(units, results)
-    done = [u for u in units if results[u.name]["status"] != "failed"]
+    done = finished_runs(units, results)
     by_level: dict[str, dict[str, list[Path]]] = {}
-    for u in done:
-        by_level.setdefault(u.meta["level"], {}).setdefault(u.meta["filter"], []).append(u.out)
-    for u in {u.meta["level"]: u for u in done}.values():
-        a, d = u.meta["angle_noise"], u.meta["distance_noise"]
-        plots.neat_fitness(by_level[u.meta["level"]], Path(out) / f"fitness-a{a:g}-d{d:g}.png",
+    for meta, path in done:
+        by_level.setdefault(meta["level"], {}).setdefault(meta["filter"], []).append(path)
+    for meta in {meta["level"]: meta for meta, _ in done}.values():
+        a, d = meta["angle_noise"], meta["distance_noise"]
+        plots.neat_fitness(by_level[meta["level"]], Path(out) / f"fitness-a{a:g}-d{d:g}.png",
                            title=f"NEAT with and without the filter, noise {a:g} deg / {d:g} px")
     if by_level:
         plots.neat_retest(by_level, Path(out) / "retest.png")

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-LABELS = {"none": "no filter", "pf": "particle filter", "kf": "Kalman filter"}
+LABELS = {"none": "no filter", "pf": "particle filter", "kf": "Kalman filter", "pose": "pose filter (MCL)"}
 
 
 def pyplot():

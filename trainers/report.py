@@ -24,7 +24,7 @@ from trainers.plots import LABELS
 from trainers.rundir import RunDir, RunError, atomic_write_text, json_ready, read_json, write_json
 
 PROG = "python -m trainers.report"
-ARMS = ("none", "kf", "pf")
+ARMS = ("none", "kf", "pf", "pose")
 STAGES = ("qtable", "sweep", "neat", "dqn")
 
 
@@ -81,8 +81,19 @@ def not_tested(cid: str, text: str, why: str) -> dict:
 
 # ---- loading what the units saved -----------------------------------------------------------
 def load_units(out: Path) -> list[dict]:
-    """``OUT/units.json`` with each unit's ``config`` and ``metrics`` (``problem``: one line, if unreadable)."""
-    records = read_json(out / "units.json")["units"]
+    """``OUT/units.json``, a record per run (a unit of several seeds gives one per seed, in ``OUT/<unit>/seed-<k>``,
+    sharing the unit's wall time), with each run's ``config`` and ``metrics`` (``problem``: one line, if
+    unreadable)."""
+    records = []
+    for r in read_json(out / "units.json")["units"]:
+        seeds = r.get("seeds")
+        if not seeds:
+            records.append(r)
+            continue
+        for k in seeds:
+            records.append(r | {"name": f"{r['name']}/seed-{k}", "out": f"{r['out']}/seed-{k}",
+                                "meta": r["meta"] | {"seed": k}, "seeds": None,
+                                "wall_s": (r.get("wall_s") or 0.0) / len(seeds)})
     for r in records:
         run = RunDir(out / r["out"])
         try:
@@ -264,16 +275,18 @@ def neat_section(records: list[dict], claims: list[dict], headline: dict) -> dic
                                  for arm, runs in at[top].items()}}
     for lv in [lv for lv in levels if lv != (0, 0)] or levels:
         g, tag = at[lv], f"{lv[0]:g} deg / {lv[1]:g} px"
-        if "pf" in g and "none" in g:
-            pf, none = ("pf", g["pf"]), ("none", g["none"])
-            claims += [claim(f"neat.mean_fitness@{tag}", f"NEAT at {tag}: higher average fitness per generation with "
-                             "filtering", "population mean fitness over generations", pf, none,
+        for arm, suffix, what in (("pf", "", "filtering"), ("pose", ".pose", "the pose filter")):
+            if arm not in g or "none" not in g:
+                continue
+            pf, none = (arm, g[arm]), ("none", g["none"])
+            claims += [claim(f"neat.mean_fitness{suffix}@{tag}", f"NEAT at {tag}: higher average fitness per "
+                             f"generation with {what}", "population mean fitness over generations", pf, none,
                              values("over_generations")),
-                       claim(f"neat.best@{tag}", f"NEAT at {tag}: higher best fitness with filtering",
+                       claim(f"neat.best{suffix}@{tag}", f"NEAT at {tag}: higher best fitness with {what}",
                              "best fitness at the last generation", pf, none, values("best")),
-                       claim(f"neat.robust@{tag}", f"NEAT trained at {tag}: filtered winners are more robust at "
-                             f"higher noise ({higher})", "winner's mean return at the higher noise", pf, none,
-                             values("retest_higher"))]
+                       claim(f"neat.robust{suffix}@{tag}", f"NEAT trained at {tag}: winners evolved with {what} are "
+                             f"more robust at higher noise ({higher})", "winner's mean return at the higher noise",
+                             pf, none, values("retest_higher"))]
     claims.append(not_tested("neat.paths", "NEAT: smoother navigation paths with filtering",
                              "qualitative in the paper; no path-smoothness measure is computed"))
     return section

@@ -12,9 +12,10 @@ Run it::
 The stages, each a grid of units from :mod:`trainers.experiments` (one trainer run per unit, in
 ``OUT/<stage>/``): ``qtable``, tabular Q-learning with no filter, the (extended) Kalman filter and the
 particle filter (paper Tables 1-2, Figs. 1-6); ``sweep``, its greedy success against observation noise;
-``neat``, NEAT with and without the filter over noise levels, winners re-tested at higher noise (paper
-Figs. 7-10); ``dqn``, TorchRL's DQN with the filter in the transform stack. The scales (seeds and flags per
-stage) are ``configs/reproduce.yaml``.
+``neat``, NEAT without a filter, with the per-radar filter and with the pose filter over noise levels, each
+arm's seeds side by side in one unit, winners re-tested at higher noise (paper Figs. 7-10); ``dqn``,
+TorchRL's DQN with the filter in the transform stack. The scales (seeds and flags per stage) are
+``configs/reproduce.yaml``.
 
 A unit that finished is reused and one with a checkpoint resumed, so an interrupted reproduction continues
 where it stopped. ``OUT/units.json`` records every unit and how it went; the report (:mod:`trainers.report`:
@@ -48,7 +49,7 @@ def flag_words(flags: dict) -> list[str]:
     return words
 
 
-def stage_units(stage: str, out: Path, settings: dict, seeds: list[int] | None, pf_model: str) -> list:
+def stage_units(stage: str, out: Path, settings: dict, seeds: list[int] | None) -> list:
     """The units of one stage at one scale (``settings``: its ``filters``, ``flags`` and, for NEAT, ``levels``)."""
     flags, filters, folder = flag_words(settings.get("flags") or {}), settings.get("filters"), out / stage
     if stage == "qtable":
@@ -56,8 +57,7 @@ def stage_units(stage: str, out: Path, settings: dict, seeds: list[int] | None, 
     elif stage == "sweep":
         units = experiments.qtable_sweep_units(folder, seeds, filters, flags)
     elif stage == "neat":
-        units = experiments.neat_sweep_units(folder, seeds, settings.get("levels"), filters,
-                                             ["--pf-model", pf_model, *flags])
+        units = experiments.neat_sweep_units(folder, seeds, settings.get("levels"), filters, flags)
     else:
         units = experiments.dqn_compare_units(folder, seeds, filters, flags)
     for u in units:
@@ -76,8 +76,6 @@ def build_parser(stages: list[str], scales: dict) -> cli.OneLineParser:
     p.add_argument("--seeds", type=cli.positive_int, help="seeds per stage (default: the scale's)")
     p.add_argument("--seed", type=cli.seed_int, default=0, help="first seed")
     p.add_argument("--stages", nargs="+", choices=stages, default=list(stages), help="stages to run")
-    p.add_argument("--neat-pf-model", choices=("radar", "pose"), default="radar",
-                   help="the NEAT filter: one filter per radar (the paper's) or Monte Carlo localisation")
     p.add_argument("--workers", type=cli.non_negative_int, default=os.cpu_count() or 1,
                    help="units at once on a local Ray, one CPU and one torch thread each (0: one after another "
                         "in this process, without Ray)")
@@ -100,7 +98,7 @@ def main(argv: list[str] | None = None) -> Path:
         settings = scales[scale][stage]
         count = args.seeds or settings.get("seeds")
         seeds = None if count is None else list(range(args.seed, args.seed + count))
-        units += stage_units(stage, out, settings, seeds, args.neat_pf_model)
+        units += stage_units(stage, out, settings, seeds)
     print(f"[reproduce] scale {scale}: {len(units)} units in stages {' '.join(args.stages)} -> {out}", flush=True)
     start = time.perf_counter()
     try:
@@ -108,7 +106,7 @@ def main(argv: list[str] | None = None) -> Path:
     except ValueError as exc:
         cli.fail(PROG, exc)
     records = [{"name": u.name, "trainer": u.trainer, "out": str(u.out.relative_to(out)), "meta": u.meta,
-                **{k: results[u.name][k] for k in ("status", "error", "wall_s")}} for u in units]
+                "seeds": u.seeds, **{k: results[u.name][k] for k in ("status", "error", "wall_s")}} for u in units]
     try:  # the stages not run now keep what an earlier invocation recorded
         earlier = read_json(out / "units.json")["units"] if (out / "units.json").is_file() else []
     except (RunError, KeyError, TypeError):
