@@ -29,7 +29,8 @@ case "$module" in
     torchpf.kalman)     tests="test_kalman.py test_transforms.py test_mutation_kills_torchpf.py" ;;
     torchpf.models)     tests="test_filter.py test_kalman.py test_mutation_kills_torchpf.py" ;;
     torchpf.transforms) tests="test_transforms.py test_mutation_kills_torchpf.py" ;;
-    torchpf.fit)        tests="test_fit.py test_mutation_kills_torchpf.py" ;;
+    torchpf.fit)        tests="test_fit.py test_fit_online.py test_mutation_kills_torchpf.py" ;;
+    torchpf.rng)        tests="test_rng.py" ;;
     envs.grid)          tests="test_grid.py test_transforms.py" ;;
     envs.car)           tests="test_car.py test_tracks.py" ;;
     envs.tracks)        tests="test_tracks.py test_car.py" ;;

@@ -324,9 +324,9 @@ def test_plot_track(tmp_path):
 # flattened [T, *B, ...] values): a changed reading (1 px), reward, counter, filter output, or a pose
 # coordinate moved by more than ~1e-3 px fails them; the tolerance (1e-10 relative) only absorbs the
 # summation order of float64 sums. Recorded with torch 2.13 on an x86-64 CPU. The filters' outputs of
-# radar_pf_b8 and pose_pf_b4 were recorded again when each row's weight update came to depend on that row
-# alone (a just-resampled row skips adding its uniform log-weight beside rows that keep theirs): those sums
-# moved by float32 round-off (1e-9 to 4e-8 relative), the trajectories not at all.
+# radar_pf_b8 and pose_pf_b4 were recorded again when every row's weight update became log w + log p(z | s)
+# (a step in which every row had just been resampled used to skip adding the uniform log w): those sums moved by
+# float32 round-off (at most 4e-9 relative), the trajectories not at all.
 PINNED = {
     "noisy_random_b30": {
         "pose": (4292506.634708969, 209853096.7422009), "observation": (241536.42589219473, 11920839.303108444),
@@ -358,21 +358,21 @@ PINNED = {
         "best_progress": (5296.0, 230560.0), "checkpoints": (29.0, 1216.0), "laps": (-91.0, -3836.0),
         "distance": (33378.0, 1551872.0), "terminated": (98.0, 4774.0), "truncated": (0.0, 0.0)},
     "radar_pf_b8": {
-        "pose": (735599.2202512311, 35653413.06377729), "observation": (233678.59215044603, 11320860.957546558),
+        "pose": (735599.2202512311, 35653413.06377729), "observation": (233678.59197836928, 11320860.974056168),
         "true_radar": (194172.0, 9297820.0), "reward": (12390.386474609375, 637383.3276367188),
         "progress": (187903.005859375, 9485766.33178711), "best_progress": (187903.005859375, 9485766.33178711),
         "checkpoints": (529.0, 25820.0), "laps": (0.0, 0.0), "distance": (214050.0, 10717450.0),
         "terminated": (85.0, 4504.0), "truncated": (0.0, 0.0),
-        "measurement": (202903.36519870162, 9747999.669696111), "pf/ess": (37974.70213198662, 1845111.1155071259),
-        "pf/log_evidence": (-321817.3135471344, -15677904.35852623)},
+        "measurement": (202903.36519870162, 9747999.669696111), "pf/ess": (37974.70190834999, 1845111.0984852314),
+        "pf/log_evidence": (-321817.3101167679, -15677904.197105408)},
     "pose_pf_b4": {
         "pose": (211557.36819458008, 10234635.347179413), "observation": (71454.0, 3415637.0),
         "true_radar": (71666.0, 3411940.0), "reward": (3379.546875, 164461.1533203125),
         "progress": (40700.853515625, 1891327.8618164062), "best_progress": (40700.853515625, 1891327.8618164062),
         "checkpoints": (104.0, 4700.0), "laps": (0.0, 0.0), "distance": (38754.0, 1800052.0),
         "terminated": (0.0, 0.0), "truncated": (0.0, 0.0),
-        "measurement": (70916.11778450012, 3418809.6409397125), "pf/ess": (7270.564955711365, 306230.49397945404),
-        "pf/log_evidence": (-50690.88646316528, -2338829.0155525208)},
+        "measurement": (70916.11778450012, 3418809.6409397125), "pf/ess": (7270.564816474915, 306230.4882297516),
+        "pf/log_evidence": (-50690.88451004028, -2338828.914691925)},
 }
 
 

@@ -231,8 +231,7 @@ class ParticleFilter(nn.Module):
         if observation is None:
             return _with_derived(particles, lw, zeros, collapses)
         self._check_observation(observation, lw)
-        return self._update(FilterState(particles, lw, zeros, collapses), observation,
-                            uniform=not lw.requires_grad)
+        return self._update(FilterState(particles, lw, zeros, collapses), observation)
 
     def reset(self, state: FilterState, mask: Tensor, observation: Tensor | None = None,
               generator: torch.Generator | None = None) -> FilterState:
@@ -279,18 +278,17 @@ class ParticleFilter(nn.Module):
         if chunks is not None:
             new = self._step_in_chunks(state, chunks, generator)
         else:
-            resampled, uniform = self._maybe_resample(state, generator)
-            new = self._predict_and_weight(resampled, uniform, observation, control, generator)
+            new = self._predict_and_weight(self._maybe_resample(state, generator), observation, control, generator)
         return new if failed is None else self._keep_rows(state, new, failed)
 
     def update(self, state: FilterState, observation: Tensor) -> FilterState:
         """Weight by ``log p(z | s)``, normalise, accumulate the evidence, handle collapse."""
         self._check_observation(observation, state.log_weights)
-        return self._update(state, observation, uniform=False)
+        return self._update(state, observation)
 
     def maybe_resample(self, state: FilterState, generator: torch.Generator | None = None) -> FilterState:
         """Resample the rows whose ESS is below ``ess_threshold * N``; keep the others as they are."""
-        return self._maybe_resample(state, generator)[0]
+        return self._maybe_resample(state, generator)
 
     # -- the steps of a step -------------------------------------------------------------------
     @staticmethod
@@ -315,21 +313,20 @@ class ParticleFilter(nn.Module):
         rows = rows.reshape(*rows.shape, *([1] * (len(batch_shape) - rows.dim()))).expand(batch_shape)
         return rows, torch.where(finite, control, torch.zeros_like(control))
 
-    def _maybe_resample(self, state: FilterState, generator) -> tuple[FilterState, bool | Tensor]:
-        """The state with its rows below the ESS threshold resampled, and the rows that now have exactly
-        uniform gradient-free weights: ``True`` (every row), ``False`` (none) or a mask ``[*B]``.
+    def _maybe_resample(self, state: FilterState, generator) -> FilterState:
+        """The state with its rows below the ESS threshold resampled.
 
         Only the rows that need it are drawn for (the scheme's random draws are theirs alone), the same
         way in every gradient mode, so that ``"stop_gradient"`` and ``None`` give the same forward pass
         for the same generator.
         """
         if self.ess_threshold <= 0.0:
-            return state, False
+            return state
         weights, ess = _derived(state)
         need = ess < self.ess_threshold * self.num_particles
         count = int(need.sum())
         if count == 0:
-            return state, False
+            return state
         rows = None if count == need.numel() else need.reshape(-1).nonzero().squeeze(-1)
         drawn = self._draw_ancestors(state.log_weights, weights, rows, generator)
         plain = self.gradient is None or (self.gradient == "stop_gradient" and not (
@@ -338,13 +335,11 @@ class ParticleFilter(nn.Module):
             # Gradient-free, some rows: gather the clouds of those rows alone, copy the others.
             particles = _resample_rows(state.particles, rows, drawn)
             log_weights = torch.where(need.unsqueeze(-1), -math.log(self.num_particles), state.log_weights)
-            return FilterState(particles, log_weights, state.log_evidence, state.collapses), need
+            return FilterState(particles, log_weights, state.log_evidence, state.collapses)
         ancestors = drawn if rows is None else _with_identity(drawn, rows, need)
         log_weights = self._resampled_log_weights(state.log_weights, ancestors, need)
         particles = _gather_particles(state.particles, ancestors)
-        exact = not log_weights.requires_grad and self.gradient != "soft"
-        uniform = (True if rows is None else need) if exact else False
-        return FilterState(particles, log_weights, state.log_evidence, state.collapses), uniform
+        return FilterState(particles, log_weights, state.log_evidence, state.collapses)
 
     def _soft_proposal(self, log_weights: Tensor) -> Tensor:
         """Soft resampling's ``log q = log(alpha w + (1 - alpha) / N)`` (detached), ``[*B, N]``."""
@@ -384,18 +379,17 @@ class ParticleFilter(nn.Module):
             new = -math.log(n)
         return torch.where(need.unsqueeze(-1), new, log_weights)
 
-    def _predict_and_weight(self, state: FilterState, uniform: bool | Tensor, observation: Tensor | None,
-                            control, generator: torch.Generator | None) -> FilterState:
+    def _predict_and_weight(self, state: FilterState, observation: Tensor | None, control,
+                            generator: torch.Generator | None) -> FilterState:
         particles = self.model.propagate(state.particles, control, generator=generator)
         if observation is None:
             return FilterState(particles, *state[1:], state.weights, state.ess)
-        return self._update(state._replace(particles=particles), observation, uniform=uniform)
+        return self._update(state._replace(particles=particles), observation)
 
-    def _update(self, state: FilterState, observation: Tensor, uniform: bool | Tensor) -> FilterState:
-        """``uniform``: the rows whose log-weights are exactly ``-log N`` with no gradient (just resampled):
-        ``True`` (every row), ``False`` (none) or a mask ``[*B]``. Their ``log w + log p(z | s)`` is not
-        formed: only their evidence increment shifts. Each row's result depends on its own flag and values
-        alone, on either path, so a row gives the same bits whatever the other rows of the batch hold."""
+    def _update(self, state: FilterState, observation: Tensor) -> FilterState:
+        """``log w + log p(z | s)``, normalised. Every row is computed the same way (a just-resampled row, with its
+        ``-log N`` weights, too) on either path, so a row's bits depend on its own values alone, whatever the
+        other rows of the batch hold or how the batch is split."""
         particles, lw = state.particles, state.log_weights
         ll = self.model.log_likelihood(observation.to(particles.dtype), particles)
         if ll.shape != lw.shape:
@@ -405,29 +399,20 @@ class ParticleFilter(nn.Module):
             # Fast path: one logsumexp. A finite normaliser proves there is no NaN / +inf / all -inf;
             # and since the weights sum to 1, increment <= max log-likelihood, so increment >= floor
             # proves that no row collapsed.
-            joint, shift = self._joint(lw, ll, uniform)
-            lse = self._log_normaliser(joint, floor - (shift.unsqueeze(-1) if isinstance(shift, Tensor) else shift))
+            joint = lw + ll
+            lse = self._log_normaliser(joint, floor)
             if lse is not None:
-                new_lw = joint - lse if uniform is True else joint.sub_(lse)  # in place only on the filter's own
-                increment = lse.squeeze(-1) if uniform is False else lse.squeeze(-1) + shift
-                return _with_derived(particles, new_lw, state.log_evidence + increment, state.collapses)
+                return _with_derived(particles, joint.sub_(lse), state.log_evidence + lse.squeeze(-1),
+                                     state.collapses)
         # NaN (and +inf) likelihoods count as impossible; the safe value keeps gradients NaN-free.
         bad = torch.isnan(ll) | (ll == math.inf)
         ll = torch.where(bad, torch.full_like(ll, -math.inf), ll)
-        joint, shift = self._joint(lw, ll, uniform)
-        lse = torch.logsumexp(joint, dim=-1)
-        collapsed = ~torch.isfinite(lse) | ~(ll.detach().amax(-1) >= floor)
-        safe_lse = torch.where(collapsed, torch.zeros_like(lse), lse)
-        new_lw = torch.where(collapsed.unsqueeze(-1), lw, joint - safe_lse.unsqueeze(-1))
-        increment = safe_lse if uniform is False else torch.where(collapsed, torch.zeros_like(lse), lse + shift)
-        return _with_derived(particles, new_lw, state.log_evidence + increment, state.collapses + collapsed.long())
-
-    def _joint(self, lw: Tensor, ll: Tensor, uniform: bool | Tensor) -> tuple[Tensor, float | Tensor]:
-        """``(log w + log p(z | s), or log p(z | s) alone in the uniform rows; -log N in those rows, else 0)``."""
-        shift = -math.log(self.num_particles)
-        if isinstance(uniform, Tensor):
-            return torch.where(uniform.unsqueeze(-1), ll, lw + ll), uniform.to(ll.dtype) * shift
-        return (ll, shift) if uniform else (lw + ll, 0.0)
+        joint = lw + ll
+        increment = torch.logsumexp(joint, dim=-1)
+        collapsed = ~torch.isfinite(increment) | ~(ll.detach().amax(-1) >= floor)
+        safe_inc = torch.where(collapsed, torch.zeros_like(increment), increment)
+        new_lw = torch.where(collapsed.unsqueeze(-1), lw, joint - safe_inc.unsqueeze(-1))
+        return _with_derived(particles, new_lw, state.log_evidence + safe_inc, state.collapses + collapsed.long())
 
     def _collapse_floor(self, dtype: torch.dtype) -> float:
         if self.collapse_log_likelihood is not None:
@@ -486,15 +471,15 @@ class ParticleFilter(nn.Module):
         sources, start = [], 0
         for chunk, _, _ in chunks:
             rows = slice(start, start + chunk.log_weights.shape[0])
-            resampled, uniform = self._maybe_resample(chunk, generator)
+            resampled = self._maybe_resample(chunk, generator)
             if resampled is not chunk:  # park the resampled rows in the new state's tensors
                 out[0][rows].copy_(resampled.particles)
                 out[1][rows].copy_(resampled.log_weights)
                 resampled = FilterState(out[0][rows], out[1][rows], *chunk[2:])
-            sources.append((rows, resampled, uniform))
+            sources.append((rows, resampled))
             start = rows.stop
-        for (rows, source, uniform), (_, observation, control) in zip(sources, chunks):
-            new = self._predict_and_weight(source, uniform, observation, control, generator)
+        for (rows, source), (_, observation, control) in zip(sources, chunks):
+            new = self._predict_and_weight(source, observation, control, generator)
             for buffer, value in zip(out, (*new, *_derived(new))):
                 buffer[rows].copy_(value)
         return FilterState(*(t.reshape(*outer, *t.shape[1:]) for t in out))
