@@ -28,6 +28,6 @@ def main(argv=None):
         raise RuntimeError(f"planned failure on try {count}")
     if args.mode == "die-once" and count == 1:
         os.kill(os.getpid(), signal.SIGKILL)
-    metrics = {"value": args.value, "tries": count}
+    metrics = {"value": args.value, "tries": count, "niceness": os.nice(0)}
     RunDir(out).write_json("metrics.json", metrics)
     return metrics

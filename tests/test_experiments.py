@@ -1,5 +1,6 @@
 """The experiment runner: skip finished units, retry once, report failures, survive a killed worker (Ray)."""
 
+import os
 import sys
 from pathlib import Path
 
@@ -24,7 +25,8 @@ def importable(monkeypatch):
 def test_local_runner_retries_reports_and_skips(tmp_path, importable):
     us = units(tmp_path, ["ok", "raise-once", "raise"])
     res = run_units(us, workers=0, progress=False)
-    assert res["u0-ok"]["status"] == "done" and res["u0-ok"]["metrics"] == {"value": 0.0, "tries": 1}
+    assert res["u0-ok"]["status"] == "done"
+    assert res["u0-ok"]["metrics"] == {"value": 0.0, "tries": 1, "niceness": os.nice(0)}
     assert res["u1-raise-once"]["status"] == "done" and res["u1-raise-once"]["metrics"]["tries"] == 2
     assert res["u2-raise"]["status"] == "failed" and "planned failure on try 2" in res["u2-raise"]["error"]
     assert (tmp_path / "u2" / "tries.txt").read_text() == "2"  # one try and exactly one retry
@@ -48,6 +50,7 @@ def test_ray_runner_survives_a_killed_worker(tmp_path, importable):
     us = units(tmp_path, ["ok", "die-once", "raise", "ok"])
     res = run_units(us, workers=2, progress=False)
     assert res["u0-ok"]["status"] == "done" and res["u3-ok"]["status"] == "done"
+    assert res["u0-ok"]["metrics"]["niceness"] == os.nice(0)  # the units keep this process's priority
     assert res["u1-die-once"]["status"] == "done" and res["u1-die-once"]["metrics"]["tries"] == 2
     assert res["u2-raise"]["status"] == "failed" and "planned failure" in res["u2-raise"]["error"]
     assert (tmp_path / "u2" / "tries.txt").read_text() == "2"

@@ -68,6 +68,8 @@ def test_report_holds_every_table_with_numbers(tiny):
     assert len(re.findall(r"\| (no filter|Kalman filter|particle filter) \| \d+\.\d%", table2)) == 3
     for name in ("python", "torch", "torchrl", "tensordict", "neat-python", "scipy"):
         assert name in text.split("Machine, versions")[1]
+    assert re.search(r"ran its units on a local Ray with 2 workers in \d+ s of wall time", text)
+    assert "| neat | 6 | 6 | 6 | 0 | 0 |" in text  # 2 levels x 3 arms, one seed each
 
 
 def test_claims_carry_their_data_and_verdicts(tiny):

@@ -129,6 +129,9 @@ def _run_on_ray(units: list[Unit], workers: int, address: str | None, progress: 
     if started:
         env = {"env_vars": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}}
         if address is None:
+            # Ray starts its workers 15 nice levels down, so on a machine doing anything else the units get
+            # what is left over; a local run's units are the work, so they keep this process's priority.
+            os.environ.setdefault("RAY_worker_niceness", "0")
             ray.init(num_cpus=max(workers, 1), include_dashboard=False, log_to_driver=False, runtime_env=env)
         else:
             ray.init(address=address, log_to_driver=False, runtime_env=env)

@@ -244,7 +244,8 @@ def neat_section(records: list[dict], claims: list[dict], headline: dict) -> dic
     higher = f"{m0['retest']['higher']['angle_noise']:g} deg / {m0['retest']['higher']['distance_noise']:g} px"
     section["blocks"].append({"text": f"{c['generations']} generations, population {c['pop_size'] or 'of neat.ini'}, "
                               f"{c['episodes_per_genome']} episode(s) per genome, at most {c['max_steps']} steps, "
-                              f"filter model '{c['pf_model']}', track '{c['track']}'. Winners re-tested over "
+                              f"track '{c['track']}'; the particle filter is one filter per radar, the pose filter "
+                              "Monte Carlo localisation on the track. Winners re-tested over "
                               f"{c['retest_episodes']} episodes at the training noise and at {higher}. Cells: mean "
                               "[95% t interval] over seeds."})
 
@@ -375,7 +376,7 @@ def build(out: Path | str) -> dict:
                            "problems": [f"{r['name']}: {r['problem']}" for r in rs if r.get("problem")]})
     return json_ready({"scale": plan["scale"], "command": plan["command"], "written": dt.datetime.now().astimezone()
                    .isoformat(timespec="seconds"), "headline": headline, "sections": sections, "claims": claims,
-                   "stages": stages, "machine": machine()})
+                   "stages": stages, "invocation": plan.get("invocation"), "machine": machine()})
 
 
 # ---- figures ------------------------------------------------------------------------------
@@ -494,10 +495,13 @@ def render(report: dict) -> str:
     lines += ["", "## 6. Machine, versions, units, wall times", "",
               f"- machine: {m['cpu']}, {m['cores']} cores, {m['platform']}",
               "- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()), "",
-              "| stage | units | finished | ran now | reused | failed | wall time of the units run now (s) |",
+              "| stage | runs | finished | ran now | reused | failed | wall time of the runs made now (s) |",
               "| --- | --- | --- | --- | --- | --- | --- |"]
     lines += [f"| {s['stage']} | {s['units']} | {s['finished']} | {s['done']} | {s['reused']} | {s['failed']} | "
               f"{s['wall_s']:.1f} |" for s in report["stages"]]
+    if (run := report.get("invocation")) and run.get("wall_s") is not None:
+        lines += ["", f"The last invocation ran its units {run['how']} in {run['wall_s']:.0f} s of wall time; the wall "
+                  "times of the runs made then add up to the time they would take one after another."]
     problems = [p for s in report["stages"] for p in s["problems"]]
     if problems:
         lines += ["", "Units without results:", ""] + [f"- {p}" for p in problems]

@@ -112,7 +112,10 @@ def main(argv: list[str] | None = None) -> Path:
     except (RunError, KeyError, TypeError):
         earlier = []
     records += [r | {"status": "earlier"} for r in earlier if r["meta"].get("stage") not in args.stages]
-    write_json(out / "units.json", {"scale": scale, "command": " ".join([PROG, *argv]), "units": records})
+    how = (f"on the Ray cluster at {args.address}" if args.address else f"on a local Ray with {args.workers} workers"
+           if args.workers else "one after another in one process")
+    write_json(out / "units.json", {"scale": scale, "command": " ".join([PROG, *argv]), "units": records,
+                                    "invocation": {"how": how, "wall_s": time.perf_counter() - start}})
     counts = {s: sum(r["status"] == s for r in results.values()) for s in ("done", "reused", "failed")}
     print("[reproduce] units: " + ", ".join(f"{n} {s}" for s, n in counts.items()), flush=True)
     for name, r in results.items():
