@@ -1538,3 +1538,32 @@ def test_zeros_for_the_partial_reset_rows_take_the_particle_last_layout_of_their
     for like, shape in ((torch.ones(3, 4), (6, 4)), (torch.ones(3), (5,))):  # row-major, and one dim
         out = _zeros_like_layout(like, shape)
         assert out.shape == shape and out.is_contiguous() and not out.any()
+
+
+# -- torchpf.transforms: the model found through batched and transformed envs ------------------------------
+def test_the_model_of_a_batched_env_is_the_first_workers_built_with_its_own_kwargs():
+    import functools
+
+    from torchrl.envs import SerialEnv, StepCounter, TransformedEnv
+
+    from envs.grid import GridNavEnv
+    from torchpf.transforms import find_state_space_model
+
+    def sigma(env):
+        return float(find_state_space_model(TransformedEnv(env, StepCounter())).observation.scale())
+
+    cart = functools.partial(GridNavEnv, obs_model="cartesian")
+    assert sigma(SerialEnv(2, [functools.partial(cart, obs_sigma=0.3), functools.partial(cart, obs_sigma=0.6)])) \
+        == pytest.approx(0.3)
+    assert sigma(SerialEnv(2, cart, create_env_kwargs=[{"obs_sigma": 0.4}, {"obs_sigma": 0.6}])) == pytest.approx(0.4)
+    assert sigma(SerialEnv(2, cart, create_env_kwargs={"obs_sigma": 0.5})) == pytest.approx(0.5)
+
+
+def test_no_model_to_find_names_the_env_given():
+    from torchrl.envs import PendulumEnv, StepCounter, TransformedEnv
+
+    from torchpf.transforms import find_state_space_model
+
+    with pytest.raises(ValueError, match=r"^cannot find a state-space model on TransformedEnv: it has no "
+                                         r"state_space_model\(\) method; pass model="):
+        find_state_space_model(TransformedEnv(PendulumEnv(), StepCounter()))

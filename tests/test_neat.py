@@ -638,6 +638,14 @@ def test_sweep_runs_every_arm_and_level_with_the_seeds_side_by_side_and_reuses_f
         assert history(run) == hist and again["generations_run"] == 0
         assert {k: v for k, v in again.items() if k not in TIMING} == {
             k: v for k, v in metrics.items() if k not in TIMING}
+    # a seed that never reached a checkpoint: --resume would fail on it, so the unit runs its seeds again
+    for name in ("metrics.json", "checkpoint.pt", "checkpoint.prev.pt"):
+        (runs[1] / name).unlink(missing_ok=True)
+    restarted = sweep()
+    assert restarted["units"]["neat/pf-a5-d10"]["status"] == "done" and restarted["table"] == summary["table"]
+    last = (out / "pf-a5-d10" / "unit.log").read_text().split("$ python -m trainers.neat")[-1].splitlines()[0]
+    assert "--overwrite" in last and "--resume" not in last
+    assert [read_json(run / "metrics.json")["generations_run"] for run in runs] == [2, 2]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -65,6 +65,14 @@ def test_a_block_of_no_rows_draws_nothing():
     assert torch.equal(blocks.generators[0].get_state(), _alone(0).get_state())
 
 
+def test_rows_last_draws_each_blocks_columns_as_its_own_draw():
+    x = rng.randn((2, 8), _blocks(), dim=-1)
+    for k in range(2):
+        assert torch.equal(x[:, _rows(k)], torch.randn((2, SIZES[k]), generator=_alone(k)))
+    assert torch.equal(rng.randn((2, 8), torch.Generator().manual_seed(1), dim=-1),
+                       torch.randn((2, 8), generator=torch.Generator().manual_seed(1)))  # plain: torch's own
+
+
 def test_select_counts_the_rows_of_each_block():
     # 8 envs of 2 filters each: flat rows 0-9 are block 0's, 10-15 block 1's.
     chosen = torch.tensor([0, 7, 9, 10, 15])
@@ -75,6 +83,8 @@ def test_select_counts_the_rows_of_each_block():
     sub = _blocks().select(chosen, 16)
     x = rng.rand((5, 4), sub)
     assert torch.equal(x[3:], torch.rand((2, 4), generator=_alone(1)))
+    none = _blocks().select(torch.tensor([], dtype=torch.long), 16)  # no rows: nothing is drawn
+    assert rng.randn((0, 3), none).shape == (0, 3)
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -88,6 +98,9 @@ def test_select_counts_the_rows_of_each_block():
     (lambda: rng.randn((), _blocks()), "one number"),
     (lambda: rng.multinomial(torch.ones(8, 2, 3), 1, True, _blocks()), "\\[R, N\\], got \\(8, 2, 3\\)"),
     (lambda: _blocks().select(torch.tensor([3, 1]), 8), "ascending"),
+    (lambda: _blocks().select(torch.tensor([1, 1]), 8), "distinct"),
+    (lambda: _blocks().select(torch.tensor([1, 8]), 8), "within the batch's 8 rows"),
+    (lambda: rng.randn((8, 2), _blocks(), dim=1), "dim must be 0 .* or -1"),
     (lambda: _blocks().set_state([torch.Generator().get_state()]), "expected 2 generator states, got 1"),
 ])
 def test_bad_blocks_raise_naming_the_value(bad, message):
@@ -173,6 +186,25 @@ def test_transform_partial_reset_draws_each_blocks_rows_from_its_generator():
     together = fresh(8, mask, _blocks(offset=1), obs)
     alone = [fresh(SIZES[k], mask[_rows(k)], _alone(k, 1), obs[_rows(k)]) for k in range(2)]
     assert torch.equal(together, torch.cat(alone))
+    assert fresh(8, torch.zeros(8, dtype=torch.bool), _blocks(offset=1), obs).numel() == 0  # a mask of no rows
+
+
+@pytest.mark.parametrize("obs_model", ["radar", "cartesian"])
+def test_grid_env_blocks_draw_each_blocks_start_and_noise(obs_model):
+    def rollout(batch, generator):
+        env = GridNavEnv(batch_size=[batch], obs_model=obs_model)
+        env.generator = generator
+        td = env.reset()
+        out = [td["true_state"]]
+        for t in range(6):
+            td["action"] = torch.full((batch,), 5 * t % 24)
+            td = env.step(td)["next"]
+            out.append(td["observation"])
+        return torch.stack(out)
+
+    together = rollout(8, _blocks())
+    for k in range(2):
+        assert torch.equal(together[:, _rows(k)], rollout(SIZES[k], _alone(k)))
 
 
 def test_transform_state_dict_keeps_the_blocks():

@@ -174,7 +174,8 @@ class ParticleFilter(nn.Module):
     ``batch_shape`` (the car's five radars), never two rows of the env batch. A step over many rows
     runs in chunks of rows (see ``CHUNK_PARTICLES``); every chunk is resampled before any is
     predicted, so the random draws come in the order of an unchunked step and the results do not
-    depend on the chunking (for models that draw their noise in one call per step).
+    depend on the chunking (for models that draw their noise in one call per step, on CPU). A
+    ``generator`` that is a :class:`torchpf.rng.BlockGenerators` draws block by block instead, unchunked.
 
     Speed notes (the results do not depend on them): clouds are kept particle-last in memory
     (``[*B, D, N]`` storage behind the public ``[*B, N, D]`` view, see

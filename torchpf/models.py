@@ -86,8 +86,8 @@ def particle_layout(shape: Sequence[int], like: Tensor, generator: torch.Generat
     likelihoods then run along contiguous memory, and the resampling gather is a row gather.
     """
     *batch, n, d = shape
-    if noise:
-        t = rng.randn((*batch, d, n), generator, device=like.device, dtype=like.dtype)
+    if noise:  # without a batch the N "particles" are the rows (an env's one state per row)
+        t = rng.randn((*batch, d, n), generator, device=like.device, dtype=like.dtype, dim=0 if batch else -1)
     else:
         t = torch.empty((*batch, d, n), device=like.device, dtype=like.dtype)
     return t.transpose(-1, -2)

@@ -92,9 +92,13 @@ class BlockGenerators:
         """The blocks of a draw for the flat ``rows`` (sorted indices) of a batch of ``total_rows`` rows (its
         leading dims flattened): block ``k`` gets as many rows as ``rows`` holds in block ``k``."""
         rows = rows.reshape(-1)
-        if rows.numel() > 1 and bool((rows[1:] < rows[:-1]).any()):
-            raise ValueError("BlockGenerators.select needs the rows in ascending order (as nonzero() gives them)")
-        ends = torch.tensor(self.sizes, device=rows.device).cumsum(0) * self._factor(total_rows)
+        factor = self._factor(total_rows)
+        if rows.numel() == 0:  # nothing is drawn
+            return self
+        if bool((rows[1:] <= rows[:-1]).any() | (rows[0] < 0) | (rows[-1] >= total_rows)):
+            raise ValueError(f"BlockGenerators.select needs distinct rows in ascending order (as nonzero() gives "
+                             f"them) within the batch's {total_rows} rows")
+        ends = torch.tensor(self.sizes, device=rows.device).cumsum(0) * factor
         counts = torch.bincount(torch.bucketize(rows, ends, right=True), minlength=len(self.sizes))
         return BlockGenerators(self.generators, counts[: len(self.sizes)].tolist())
 
@@ -154,11 +158,19 @@ def _by_block(out: Tensor, generator: BlockGenerators, fill) -> Tensor:
     return out
 
 
-def randn(shape: Sequence[int], generator=None, *, device=None, dtype=None) -> Tensor:
-    """``torch.randn(shape, generator=generator)``; with a :class:`BlockGenerators`, each block's rows of the
-    leading dim from its own generator."""
+def randn(shape: Sequence[int], generator=None, *, device=None, dtype=None, dim: int = 0) -> Tensor:
+    """``torch.randn(shape, generator=generator)``; with a :class:`BlockGenerators`, each block's rows from its own
+    generator. The rows are the leading dim, or ``dim=-1``: the last (each block's columns drawn as one
+    ``[..., rows]`` draw of their own, as for a state stored row-last)."""
     if not isinstance(generator, BlockGenerators):
         return torch.randn(shape, generator=generator, device=device, dtype=dtype)
+    if dim == -1:
+        *lead, rows = shape
+        parts = [torch.randn((*lead, n), generator=g, device=device, dtype=dtype)
+                 for g, n in generator.blocks(rows) if n]
+        return torch.cat(parts, -1) if parts else torch.empty(shape, device=device, dtype=dtype)
+    if dim != 0:
+        raise ValueError(f"dim must be 0 (rows first) or -1 (rows last), got {dim!r}")
     out = torch.empty(shape, device=device, dtype=dtype)
     return _by_block(out, generator, lambda rows, g: rows.normal_(generator=g))
 

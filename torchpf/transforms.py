@@ -73,18 +73,15 @@ NORMALISERS = (ObservationNorm, VecNorm, VecNormV2)
 def find_state_space_model(env: EnvBase):
     """The ``state_space_model()`` of ``env``, looking through transformed and batched envs.
 
-    ``SerialEnv``/``ParallelEnv`` sub-envs come from one constructor: the model of the first is used.
-    Raises ``ValueError`` when no model can be found.
+    ``SerialEnv``/``ParallelEnv`` sub-envs: the model of the first worker's env is used (TorchRL keeps a
+    constructor and a kwargs dict per worker). Raises ``ValueError`` when no model can be found.
     """
     seen = env
     while seen is not None:
         if isinstance(seen, TransformedEnv):
             seen = seen.base_env
         elif isinstance(seen, BatchedEnvBase):
-            fns, kwargs = seen.create_env_fn, seen.create_env_kwargs
-            make = fns[0] if isinstance(fns, (list, tuple)) else fns
-            kw = kwargs[0] if isinstance(kwargs, (list, tuple)) else (kwargs or {})
-            sub = make(**kw)
+            sub = seen.create_env_fn[0](**seen.create_env_kwargs[0])
             try:
                 return find_state_space_model(sub)
             finally:

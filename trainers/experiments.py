@@ -66,11 +66,22 @@ def run_unit(unit: Unit) -> dict:
     unit.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     with open(unit.out / "unit.log", "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-        resume = any(run.has_checkpoint() for run in runs)
-        argv = ["--resume", str(unit.out)] if resume else [*unit.argv, "--out", str(unit.out), "--overwrite"]
+        argv = ["--resume", str(unit.out)] if _resumable(unit, runs) else [*unit.argv, "--out", str(unit.out),
+                                                                           "--overwrite"]
         print(f"$ python -m {unit.module} {' '.join(argv)}", flush=True)
         metrics = main(argv)
     return {"status": "done", "error": None, "metrics": metrics, "wall_s": time.perf_counter() - start}
+
+
+def _resumable(unit: Unit, runs: list[RunDir]) -> bool:
+    """Whether ``--resume`` continues exactly the unit's runs: a checkpoint in each of them (a unit of several
+    seeds resumes the ``seed-<k>`` runs it finds, so those must be its seeds, each with a checkpoint; a
+    seed that never reached one makes the unit start again)."""
+    if unit.seeds is not None:
+        found = {p.name for p in unit.out.glob("seed-*")}
+        if found != {f"seed-{k}" for k in unit.seeds}:
+            return False
+    return all(run.has_checkpoint() for run in runs)
 
 
 def _attempt(unit: Unit, retries: int) -> dict:
@@ -158,7 +169,8 @@ def _run_on_ray(units: list[Unit], workers: int, address: str | None, progress: 
 
 
 def unit_metrics(unit: Unit) -> dict:
-    """A finished unit's ``metrics.json`` (``RunError`` naming the file if it is missing or corrupt)."""
+    """A finished unit's ``metrics.json``, for a unit of one run (``RunError`` naming the file if it is missing or
+    corrupt); :func:`finished_runs` gives every run of units of several seeds."""
     return RunDir(unit.out).read_json(METRICS)
 
 
@@ -241,7 +253,8 @@ def neat_sweep_units(out: Path | str, seeds: list[int] | None = None, levels: li
 def neat_sweep_table(units: list[Unit], results: dict[str, dict] | None = None) -> list[dict]:
     """Per noise level and arm, over the finished runs' ``metrics.json``: the mean and t interval
     (``trainers.stats.mean_ci``) of the best and mean fitness at the last generation and of the winners'
-    re-test returns at the training and the higher noise. Runs that did not finish are counted in ``failed``."""
+    re-test returns at the training and the higher noise. Runs that did not finish, and the runs of a unit that
+    failed, are counted in ``failed``."""
     from trainers.stats import mean_ci as _mean_ci
 
     def mean_ci(values):  # an interval over one run is None

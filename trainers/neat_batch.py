@@ -7,7 +7,8 @@ are a block of consecutive rows. Each seed draws its own env seed per evaluation
 alone does, and its block of cars is given its own noise: with one seed, ``env.set_seed(s)`` and the
 filter's generator seeded with ``s + 1``; with several, one ``torch.Generator`` per block for the env and
 for the filter (``torchpf.BlockGenerators``), so that each block draws exactly what an env of that block
-alone draws: each seed's run is the run of that seed alone, bit for bit.
+alone draws: each seed's run is the run of that seed alone, bit for bit (on CPU; on CUDA too as long as
+the filter of a seed alone does not split its step into chunks, which it does only past about 3,500 cars).
 
 :class:`SeedRun` is one seed's run (its directory, population, history and own RNGs; :class:`GenerationLog`
 writes its history and checkpoints) and :func:`evolve` runs the seeds' neat-python populations side by side,
