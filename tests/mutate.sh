@@ -28,7 +28,7 @@ case "$module" in
     torchpf.filter)     tests="test_filter.py test_resampling.py test_mutation_kills_torchpf.py" ;;
     torchpf.kalman)     tests="test_kalman.py test_transforms.py test_mutation_kills_torchpf.py" ;;
     torchpf.models)     tests="test_filter.py test_kalman.py test_mutation_kills_torchpf.py" ;;
-    torchpf.transforms) tests="test_transforms.py test_mutation_kills_torchpf.py" ;;
+    torchpf.transforms) tests="test_transforms.py test_fit_online.py test_rng.py test_mutation_kills_torchpf.py" ;;
     torchpf.fit)        tests="test_fit.py test_fit_online.py test_mutation_kills_torchpf.py" ;;
     torchpf.rng)        tests="test_rng.py" ;;
     envs.grid)          tests="test_grid.py test_transforms.py" ;;

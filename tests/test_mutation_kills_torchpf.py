@@ -1567,3 +1567,218 @@ def test_no_model_to_find_names_the_env_given():
     with pytest.raises(ValueError, match=r"^cannot find a state-space model on TransformedEnv: it has no "
                                          r"state_space_model\(\) method; pass model="):
         find_state_space_model(TransformedEnv(PendulumEnv(), StepCounter()))
+
+
+def _nested_radar_env(out_key="observation"):
+    """The grid env with its radar reading moved to the nested key ("sensors", "radar"), filtered from there."""
+    from torchrl.envs import Compose, RenameTransform, TransformedEnv
+
+    from envs.grid import GridNavEnv
+
+    model = GridNavEnv().state_space_model()
+    model.observation_key = ("sensors", "radar")
+    return TransformedEnv(GridNavEnv(batch_size=[3]), Compose(
+        RenameTransform(["radar"], [("sensors", "radar")], create_copy=False),
+        ParticleFilterTransform(model=model, num_particles=16, seed=0, out_key=out_key)))
+
+
+def test_a_nested_reading_key_is_found_in_the_spec_and_a_sub_spec_is_no_out_key():
+    env = _nested_radar_env()
+    td = env.rollout(3)
+    assert td["next", "observation"].shape == (3, 3, 2) and ("sensors", "radar") in td["next"].keys(True, True)
+    with pytest.raises(ValueError, match=r"^ParticleFilterTransform: out_key 'sensors' is not in the env's "
+                                         r"observation spec \(keys: \[.*\('sensors', 'radar'\)\]\)$"):
+        _ = _nested_radar_env(out_key="sensors").observation_spec
+
+
+def test_a_reading_key_missing_from_the_spec_names_the_transform_the_role_and_the_key():
+    from torchrl.envs import TransformedEnv
+
+    from envs.grid import GridNavEnv
+
+    model = GridNavEnv().state_space_model()
+    model.observation_key = ("sensors", "radar")
+    env = TransformedEnv(GridNavEnv(batch_size=[3]), ParticleFilterTransform(model=model, num_particles=16))
+    with pytest.raises(ValueError, match=r"^ParticleFilterTransform: the model's observation_key \('sensors', "
+                                         r"'radar'\) is not in the env's observation spec \(keys: \["):
+        _ = env.observation_spec
+
+
+def test_a_step_without_the_filter_state_says_to_reset_first():
+    from torchrl.envs import TransformedEnv
+
+    from envs.grid import GridNavEnv
+
+    env = TransformedEnv(GridNavEnv(batch_size=[3]), ParticleFilterTransform(num_particles=16))
+    td = env.reset().exclude("pf").set("action", torch.zeros(3, dtype=torch.long))
+    with pytest.raises(KeyError, match=r"^'ParticleFilterTransform: no filter state in the tensordict passed to "
+                                       r"step\(\); call env.reset\(\) first and pass its output on'$"):
+        env.step(td)
+
+
+def test_a_transform_given_its_model_knows_it_before_it_is_attached():
+    from envs.car import CarEnv
+
+    t = ParticleFilterTransform(model=CarEnv().state_space_model())
+    assert t.num_particles == 30 and t.in_keys == ["observation"]  # the model's own count and key
+    assert ParticleFilterTransform().num_particles is None and ParticleFilterTransform().in_keys == []
+
+
+def test_the_estimate_takes_the_reading_dtype_on_reset_and_step():
+    from torchrl.envs import TransformedEnv
+
+    from envs.grid import GridNavEnv
+
+    model = GridNavEnv().state_space_model().double()  # a float64 filter on float32 readings
+    env = TransformedEnv(GridNavEnv(batch_size=[3]), ParticleFilterTransform(model=model, num_particles=16, seed=0))
+    td = env.rollout(3)
+    assert td["observation"].dtype == torch.float32 and td["next", "observation"].dtype == torch.float32
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"gradient": "bogus"}, "gradient"),
+    ({"ess_threshold": 2.0}, "ess_threshold"),
+    ({"collapse_log_likelihood": math.inf}, "collapse_log_likelihood must be a float < inf or None, got inf"),
+])
+def test_a_transform_refuses_bad_filter_settings_when_built_not_at_the_first_reset(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        ParticleFilterTransform(num_particles=16, **kwargs)
+
+
+def test_the_transforms_filter_settings_reach_its_filter():
+    from torchrl.envs import TransformedEnv
+
+    from envs.grid import GridNavEnv
+
+    t = ParticleFilterTransform(num_particles=16, resampling="multinomial", ess_threshold=0.25,
+                                gradient="stop_gradient", collapse_log_likelihood=-math.inf)
+    TransformedEnv(GridNavEnv(batch_size=[2]), t).reset()
+    f = t.filter
+    assert (f.resampling, f.ess_threshold, f.gradient, f.collapse_log_likelihood) == (
+        "multinomial", 0.25, "stop_gradient", -math.inf)
+
+
+def test_a_filter_transforms_default_keys():
+    t = ParticleFilterTransform()
+    assert (t.out_key, t.measurement_key, t.prefix, t.out_keys) == ("observation", "measurement", "pf", ["observation"])
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"out_key": ""}, "out_key must be a tensordict key (a str or a tuple of str), got ''"),
+    ({"out_key": ("obs", 3)}, "out_key must be a tensordict key (a str or a tuple of str), got ('obs', 3)"),
+    ({"measurement_key": ("raw", "")}, "measurement_key must be a tensordict key (a str or a tuple of str), "
+                                       "got ('raw', '')"),
+    ({"measurement_key": ()}, "measurement_key must be a tensordict key (a str or a tuple of str), got ()"),
+    ({"prefix": ""}, "prefix must be a non-empty str not starting with '_', got ''"),
+    ({"model": 3}, "model must be a torchpf.models.StateSpaceModel (an nn.Module), got int"),
+    ({"seed": "x"}, "seed must be an int or None, got 'x'"),
+])
+def test_bad_transform_arguments_are_named_with_their_value(kwargs, message):
+    with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
+        ParticleFilterTransform(**kwargs)
+
+
+def test_a_transform_with_no_model_and_no_env_says_how_to_give_it_one():
+    with pytest.raises(ValueError, match=r"^ParticleFilterTransform has no model: append it to an env with "
+                                         r"state_space_model\(\), or pass model=$"):
+        _ = ParticleFilterTransform().model
+
+
+def _normalised_grid(inner, outer=None):
+    from torchrl.envs import TransformedEnv
+
+    from envs.grid import GridNavEnv
+
+    env = TransformedEnv(GridNavEnv(batch_size=[2]), inner)
+    return TransformedEnv(env, outer, auto_unwrap=False) if outer is not None else env
+
+
+def test_a_normaliser_before_the_filter_warns_once_with_the_whole_message_at_the_callers_line():
+    import warnings
+
+    from torchrl.envs import Compose, ObservationNorm, UnsqueezeTransform
+
+    norm = ObservationNorm(loc=0.0, scale=1.0, in_keys=["radar"])
+    env = _normalised_grid(norm, ParticleFilterTransform(num_particles=8))  # the normaliser one env further in
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _ = env.transform.model
+    [w] = [w for w in caught if "precedes" in str(w.message)]
+    assert w.category is UserWarning and w.filename == __file__  # the line that met it, not torchpf's or TorchRL's
+    env = _normalised_grid(norm.clone(), ParticleFilterTransform(num_particles=8))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        env.reset()
+    assert [w.filename for w in caught if "precedes" in str(w.message)] == [__file__]
+    assert str(w.message) == ("ObservationNorm precedes ParticleFilterTransform on ['radar']: the filter takes "
+                              "normalised values for raw readings (its likelihood and estimate are then wrong); "
+                              "place the normalising transform after the filter")
+    quiet = [  # a transform that is not a normaliser, and a normaliser writing another key, leave the reading raw
+        _normalised_grid(Compose(UnsqueezeTransform(-1, in_keys=["radar"], out_keys=["radar_1"]),
+                                 ParticleFilterTransform(num_particles=8))),
+        _normalised_grid(Compose(ObservationNorm(loc=0.0, scale=1.0, in_keys=["radar"], out_keys=["radar_n"]),
+                                 ParticleFilterTransform(num_particles=8)))]
+    for env in quiet:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            _ = env.transform[-1].model
+        assert not [w for w in caught if "precedes" in str(w.message)]
+
+
+def test_the_warning_names_str_and_nested_keys_together():
+    import warnings
+
+    from torchrl.envs import Compose, ObservationNorm, RenameTransform
+
+    model = __import__("envs.grid", fromlist=["GridNavEnv"]).GridNavEnv().state_space_model()
+    model.observation_key = ("sensors", "radar")
+    env = _normalised_grid(Compose(
+        RenameTransform(["radar"], [("sensors", "radar")], create_copy=False),
+        ObservationNorm(loc=0.0, scale=1.0, in_keys=[("sensors", "radar"), "observation"]),
+        ParticleFilterTransform(model=model, num_particles=8)))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _ = env.transform[-1].model
+    [w] = [w for w in caught if "precedes" in str(w.message)]
+    assert "on [('sensors', 'radar'), 'observation']:" in str(w.message)
+
+
+def test_a_partial_reset_given_the_state_draws_from_the_filters_generator_and_weights_by_the_readings():
+    """Per-radar filters (5 per car): the reset cars get fresh clouds drawn from the transform's own generator
+    (torch's global seed does not matter) and weighted by their first readings; the other cars keep theirs."""
+    from torchrl.envs import TransformedEnv
+
+    from envs.car import CarEnv
+
+    env = TransformedEnv(CarEnv(batch_size=[4], distance_noise=25.0, seed=0), ParticleFilterTransform(seed=3))
+    td = env.reset()
+    td = env.step(td.set("action", torch.zeros(4, dtype=torch.long)))["next"]
+    mask = torch.tensor([False, True, False, True])
+
+    def reset(global_seed):
+        torch.manual_seed(global_seed)
+        env.base_env.set_seed(7)  # the same readings
+        env.transform.set_seed(3)
+        return env.reset(td.clone().set("_reset", mask.unsqueeze(-1)))
+
+    a, b = reset(0), reset(1)
+    assert torch.equal(a["pf", "_particles"], b["pf", "_particles"])
+    assert torch.equal(a["pf", "_particles"][~mask], td["pf", "_particles"][~mask])
+    fresh = a["pf", "_log_weights"][mask]  # [2, 5, N]: weighted by the reading, so not uniform
+    assert fresh.shape[:2] == (2, 5) and (fresh.amax(-1) - fresh.amin(-1) > 1e-3).all()
+
+
+def test_the_state_spec_keeps_the_envs_state_and_adds_the_filters_but_no_outputs():
+    from torchrl.envs import TransformedEnv
+
+    from envs.grid import GridNavEnv
+
+    env = TransformedEnv(GridNavEnv(batch_size=[3]), ParticleFilterTransform(num_particles=16))
+    state = env.full_state_spec
+    shapes = {k: (tuple(state[k].shape), state[k].dtype) for k in state.keys(True, True)}
+    assert shapes == {
+        "true_state": ((3, 2), torch.float32), "target_index": ((3,), torch.int64),
+        "idle_steps": ((3, 1), torch.int64), "episode_steps": ((3, 1), torch.int64),
+        ("pf", "_particles"): ((3, 16, 2), torch.float32), ("pf", "_log_weights"): ((3, 16), torch.float32),
+        ("pf", "log_evidence"): ((3, 1), torch.float32), ("pf", "collapses"): ((3, 1), torch.int64)}
+    assert env.full_observation_spec[("pf", "ess")].shape == (3, 1)  # a diagnostic: an output, not state

@@ -168,3 +168,24 @@ def test_cli_bad_input_exit_code_2_no_traceback():
                           text=True, cwd=ROOT)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_an_interrupted_reproduction_leaves_its_record_and_a_report_of_what_finished(tmp_path, monkeypatch):
+    from trainers import experiments, report
+
+    out, real, calls = tmp_path / "cut", experiments.run_unit, []
+
+    def killed_at_the_third_unit(unit):
+        calls.append(unit.name)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(unit)
+
+    monkeypatch.setattr(experiments, "run_unit", killed_at_the_third_unit)
+    with pytest.raises(KeyboardInterrupt):
+        reproduce.main(["--scale", "tiny", "--stages", "qtable", "--out", str(out), "--quiet", "--workers", "0"])
+    recorded = units(out)
+    assert [u["status"] for u in recorded.values()] == ["done", "done"] + ["pending"] * 4
+    assert all(recorded[n]["wall_s"] > 0 for n in calls[:2])
+    text = report.write(out).read_text()
+    assert "| qtable | 6 | 2 | 2 | 0 | 0 | 4 |" in text and "Units without results" not in text

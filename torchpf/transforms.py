@@ -50,10 +50,14 @@ Example::
 from __future__ import annotations
 
 import operator
+import sys
 import warnings
+from pathlib import Path
 from typing import NamedTuple
 
+import tensordict
 import torch
+import torchrl
 from tensordict import TensorDictBase
 from tensordict.utils import unravel_key
 from torch import Tensor, nn
@@ -108,6 +112,18 @@ def _flat_transforms(transform: Transform):
             yield from _flat_transforms(t)
     else:
         yield transform
+
+
+_LIBRARIES = tuple(str(Path(m.__file__).parent) for m in (torch, torchrl, tensordict)) + (str(Path(__file__).parent),)
+
+
+def _outside_libraries() -> int:
+    """The ``stacklevel`` of the first caller outside torch, TorchRL, tensordict and torchpf: a warning then
+    points to the user's line, however deep in an env's reset it was found."""
+    frame, level = sys._getframe(2), 2  # level 1 is the function that warns
+    while frame is not None and frame.f_code.co_filename.startswith(_LIBRARIES):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 def _shaped(t: Tensor, shape) -> Tensor:
@@ -221,7 +237,7 @@ class _FilterTransform(Transform):
                     warnings.warn(f"{type(t).__name__} precedes {type(self).__name__} on {sorted(hit, key=str)}: "
                                   "the filter takes normalised values for raw readings (its likelihood and "
                                   "estimate are then wrong); place the normalising transform after the filter",
-                                  UserWarning, stacklevel=3)
+                                  UserWarning, stacklevel=_outside_libraries())
             env = env.base_env
 
     # -- TorchRL's parent bookkeeping: a model found from the env belongs to that env ----------------

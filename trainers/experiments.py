@@ -111,26 +111,32 @@ def _ray_unit(unit: Unit, threads: int) -> dict:
 
 
 def run_units(units: list[Unit], workers: int = 0, address: str | None = None, progress: bool = True,
-              retries: int = 1) -> dict[str, dict]:
+              retries: int = 1, on_result=None) -> dict[str, dict]:
     """Run every unit (see the module docstring); returns ``{name: {status, error, metrics, wall_s}}``.
 
     ``workers=0`` and no ``address``: one after another in this process. Otherwise on Ray, one CPU and one
     torch thread per unit: ``address=None`` starts a local Ray with ``workers`` CPUs; ``"auto"`` or
     ``"ray://HOST:PORT"`` joins a cluster (every node needs this package installed and must see the run
     directories at the same path). A unit that raises, or whose worker process dies, is retried
-    ``retries`` times and then reported as failed; the other units still run.
+    ``retries`` times and then reported as failed; the other units still run. ``on_result(unit, result)``, if
+    given, is called as each unit ends (to keep a record that an interrupted run leaves behind).
     """
     names = [u.name for u in units]
     if len(set(names)) != len(names):
         raise ValueError(f"unit names must be unique, got duplicates in {names}")
     if workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers!r}")
+    report = on_result or (lambda unit, result: None)
     if workers == 0 and address is None:
-        return {u.name: _attempt(u, retries) for u in tqdm(units, desc="units", unit="unit", disable=not progress)}
-    return _run_on_ray(units, workers, address, progress, retries)
+        results = {}
+        for u in tqdm(units, desc="units", unit="unit", disable=not progress):
+            results[u.name] = _attempt(u, retries)
+            report(u, results[u.name])
+        return results
+    return _run_on_ray(units, workers, address, progress, retries, report)
 
 
-def _run_on_ray(units: list[Unit], workers: int, address: str | None, progress: bool, retries: int) -> dict:
+def _run_on_ray(units: list[Unit], workers: int, address: str | None, progress: bool, retries: int, report) -> dict:
     import os
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -160,6 +166,7 @@ def _run_on_ray(units: list[Unit], workers: int, address: str | None, progress: 
                     cause = getattr(exc, "cause", None) or exc
                     results[unit.name] = {"status": "failed", "error": _describe(cause).splitlines()[-1],
                                           "metrics": None, "wall_s": 0.0}
+                report(unit, results[unit.name])
                 bar.set_postfix_str(f"{unit.name}: {results[unit.name]['status']}")
                 bar.update()
     finally:

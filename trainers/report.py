@@ -371,9 +371,11 @@ def build(out: Path | str) -> dict:
         rs = [r for r in records if r["meta"].get("stage") == stage]
         if rs:
             stages.append({"stage": stage, "units": len(rs), "finished": sum(r["metrics"] is not None for r in rs),
-                           **{s: sum(r.get("status") == s for r in rs) for s in ("done", "reused", "failed")},
+                           **{s: sum(r.get("status") == s for r in rs)
+                              for s in ("done", "reused", "failed", "pending")},
                            "wall_s": sum(r.get("wall_s") or 0.0 for r in rs),
-                           "problems": [f"{r['name']}: {r['problem']}" for r in rs if r.get("problem")]})
+                           "problems": [f"{r['name']}: {r['problem']}" for r in rs
+                                        if r.get("problem") and r.get("status") != "pending"]})
     return json_ready({"scale": plan["scale"], "command": plan["command"], "written": dt.datetime.now().astimezone()
                    .isoformat(timespec="seconds"), "headline": headline, "sections": sections, "claims": claims,
                    "stages": stages, "invocation": plan.get("invocation"), "machine": machine()})
@@ -495,10 +497,11 @@ def render(report: dict) -> str:
     lines += ["", "## 6. Machine, versions, units, wall times", "",
               f"- machine: {m['cpu']}, {m['cores']} cores, {m['platform']}",
               "- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()), "",
-              "| stage | runs | finished | ran now | reused | failed | wall time of the runs made now (s) |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
+              "| stage | runs | finished | ran now | reused | failed | not run (stopped before) "
+              "| wall time of the runs made now (s) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     lines += [f"| {s['stage']} | {s['units']} | {s['finished']} | {s['done']} | {s['reused']} | {s['failed']} | "
-              f"{s['wall_s']:.1f} |" for s in report["stages"]]
+              f"{s['pending']} | {s['wall_s']:.1f} |" for s in report["stages"]]
     if (run := report.get("invocation")) and run.get("wall_s") is not None:
         lines += ["", f"The last invocation ran its units {run['how']} in {run['wall_s']:.0f} s of wall time; the wall "
                   "times of the runs made then add up to the time they would take one after another."]

@@ -100,22 +100,31 @@ def main(argv: list[str] | None = None) -> Path:
         seeds = None if count is None else list(range(args.seed, args.seed + count))
         units += stage_units(stage, out, settings, seeds)
     print(f"[reproduce] scale {scale}: {len(units)} units in stages {' '.join(args.stages)} -> {out}", flush=True)
-    start = time.perf_counter()
-    try:
-        results = experiments.run_units(units, workers=args.workers, address=args.address, progress=not args.quiet)
-    except ValueError as exc:
-        cli.fail(PROG, exc)
-    records = [{"name": u.name, "trainer": u.trainer, "out": str(u.out.relative_to(out)), "meta": u.meta,
-                "seeds": u.seeds, **{k: results[u.name][k] for k in ("status", "error", "wall_s")}} for u in units]
     try:  # the stages not run now keep what an earlier invocation recorded
         earlier = read_json(out / "units.json")["units"] if (out / "units.json").is_file() else []
     except (RunError, KeyError, TypeError):
         earlier = []
-    records += [r | {"status": "earlier"} for r in earlier if r["meta"].get("stage") not in args.stages]
+    kept = [r | {"status": "earlier"} for r in earlier if r["meta"].get("stage") not in args.stages]
+    records = {u.name: {"name": u.name, "trainer": u.trainer, "out": str(u.out.relative_to(out)), "meta": u.meta,
+                        "seeds": u.seeds, "status": "pending", "error": None, "wall_s": None} for u in units}
     how = (f"on the Ray cluster at {args.address}" if args.address else f"on a local Ray with {args.workers} workers"
            if args.workers else "one after another in one process")
-    write_json(out / "units.json", {"scale": scale, "command": " ".join([PROG, *argv]), "units": records,
-                                    "invocation": {"how": how, "wall_s": time.perf_counter() - start}})
+    start = time.perf_counter()
+
+    def record(unit=None, result=None) -> None:  # after every unit: an interrupted run leaves its record behind
+        if unit is not None:
+            records[unit.name].update({k: result[k] for k in ("status", "error", "wall_s")})
+        write_json(out / "units.json", {"scale": scale, "command": " ".join([PROG, *argv]),
+                                        "units": [*records.values(), *kept],
+                                        "invocation": {"how": how, "wall_s": time.perf_counter() - start}})
+
+    record()
+    try:
+        results = experiments.run_units(units, workers=args.workers, address=args.address, progress=not args.quiet,
+                                        on_result=record)
+    except ValueError as exc:
+        cli.fail(PROG, exc)
+    record()
     counts = {s: sum(r["status"] == s for r in results.values()) for s in ("done", "reused", "failed")}
     print("[reproduce] units: " + ", ".join(f"{n} {s}" for s, n in counts.items()), flush=True)
     for name, r in results.items():
