@@ -189,3 +189,8 @@ def test_an_interrupted_reproduction_leaves_its_record_and_a_report_of_what_fini
     assert all(recorded[n]["wall_s"] > 0 for n in calls[:2])
     text = report.write(out).read_text()
     assert "| qtable | 6 | 2 | 2 | 0 | 0 | 4 |" in text and "Units without results" not in text
+    # --record-only runs nothing: it records what finished and writes the report of those
+    monkeypatch.undo()
+    reproduce.main(["--scale", "tiny", "--stages", "qtable", "--out", str(out), "--quiet", "--record-only"])
+    assert [u["status"] for u in units(out).values()] == ["reused", "reused"] + ["pending"] * 4
+    assert "| qtable | 6 | 2 | 0 | 2 | 0 | 4 |" in (out / "REPORT.md").read_text()

@@ -54,11 +54,16 @@ class Unit:
         return [(self.meta | {"seed": k}, self.out / f"seed-{k}") for k in self.seeds]
 
 
+def finished(unit: Unit) -> bool:
+    """Whether every run of ``unit`` has finished (its ``metrics.json`` written)."""
+    return all(RunDir(path).finished() for _, path in unit.runs())
+
+
 def run_unit(unit: Unit) -> dict:
     """Run (or reuse, or resume) one unit in this process; its output goes to ``out/unit.log``. The metrics are
     the run's, or ``{seed: metrics}`` for a unit of several seeds."""
     runs = [RunDir(path) for _, path in unit.runs()]
-    if all(run.finished() for run in runs):
+    if finished(unit):
         metrics = [run.read_json(METRICS) for run in runs]
         return {"status": "reused", "error": None, "wall_s": 0.0,
                 "metrics": metrics[0] if unit.seeds is None else dict(zip(unit.seeds, metrics))}
@@ -187,7 +192,7 @@ def finished_runs(units: list[Unit], results: dict[str, dict] | None = None) -> 
             for meta, path in u.runs() if RunDir(path).finished()]
 
 
-__all__ = ["Unit", "finished_runs", "run_unit", "run_units", "unit_metrics", "RunError"]
+__all__ = ["Unit", "finished", "finished_runs", "run_unit", "run_units", "unit_metrics", "RunError"]
 
 
 # ---- qtable experiments

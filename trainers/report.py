@@ -502,7 +502,7 @@ def render(report: dict) -> str:
               "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     lines += [f"| {s['stage']} | {s['units']} | {s['finished']} | {s['done']} | {s['reused']} | {s['failed']} | "
               f"{s['pending']} | {s['wall_s']:.1f} |" for s in report["stages"]]
-    if (run := report.get("invocation")) and run.get("wall_s") is not None:
+    if (run := report.get("invocation")) and run.get("how") and run.get("wall_s") is not None:
         lines += ["", f"The last invocation ran its units {run['how']} in {run['wall_s']:.0f} s of wall time; the wall "
                   "times of the runs made then add up to the time they would take one after another."]
     problems = [p for s in report["stages"] for p in s["problems"]]

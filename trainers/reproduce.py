@@ -82,6 +82,8 @@ def build_parser(stages: list[str], scales: dict) -> cli.OneLineParser:
     p.add_argument("--address", default=None, help="a Ray cluster to run the units on: auto or ray://HOST:PORT")
     p.add_argument("--out", default="results", help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--record-only", action="store_true",
+                   help="run nothing: record which units have finished in OUT and write the report of those")
     return p
 
 
@@ -107,8 +109,8 @@ def main(argv: list[str] | None = None) -> Path:
     kept = [r | {"status": "earlier"} for r in earlier if r["meta"].get("stage") not in args.stages]
     records = {u.name: {"name": u.name, "trainer": u.trainer, "out": str(u.out.relative_to(out)), "meta": u.meta,
                         "seeds": u.seeds, "status": "pending", "error": None, "wall_s": None} for u in units}
-    how = (f"on the Ray cluster at {args.address}" if args.address else f"on a local Ray with {args.workers} workers"
-           if args.workers else "one after another in one process")
+    how = (None if args.record_only else f"on the Ray cluster at {args.address}" if args.address
+           else f"on a local Ray with {args.workers} workers" if args.workers else "one after another in one process")
     start = time.perf_counter()
 
     def record(unit=None, result=None) -> None:  # after every unit: an interrupted run leaves its record behind
@@ -119,13 +121,20 @@ def main(argv: list[str] | None = None) -> Path:
                                         "invocation": {"how": how, "wall_s": time.perf_counter() - start}})
 
     record()
-    try:
-        results = experiments.run_units(units, workers=args.workers, address=args.address, progress=not args.quiet,
-                                        on_result=record)
-    except ValueError as exc:
-        cli.fail(PROG, exc)
+    if args.record_only:
+        results = {}
+        for u in units:
+            results[u.name] = {"status": "reused" if experiments.finished(u) else "pending", "error": None,
+                               "wall_s": 0.0}
+            record(u, results[u.name])
+    else:
+        try:
+            results = experiments.run_units(units, workers=args.workers, address=args.address,
+                                            progress=not args.quiet, on_result=record)
+        except ValueError as exc:
+            cli.fail(PROG, exc)
     record()
-    counts = {s: sum(r["status"] == s for r in results.values()) for s in ("done", "reused", "failed")}
+    counts = {s: sum(r["status"] == s for r in results.values()) for s in ("done", "reused", "failed", "pending")}
     print("[reproduce] units: " + ", ".join(f"{n} {s}" for s, n in counts.items()), flush=True)
     for name, r in results.items():
         if r["status"] == "failed":
