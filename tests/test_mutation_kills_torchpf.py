@@ -1703,13 +1703,17 @@ def test_a_normaliser_before_the_filter_warns_once_with_the_whole_message_at_the
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         _ = env.transform.model
+    from torchpf.transforms import _LIBRARIES
+
     [w] = [w for w in caught if "precedes" in str(w.message)]
-    assert w.category is UserWarning and w.filename == __file__  # the line that met it, not torchpf's or TorchRL's
+    # the line that met it (this file, or a test harness's wrapper around it), not torchpf's, TorchRL's or torch's
+    assert w.category is UserWarning and not w.filename.startswith(_LIBRARIES)
     env = _normalised_grid(norm.clone(), ParticleFilterTransform(num_particles=8))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         env.reset()
-    assert [w.filename for w in caught if "precedes" in str(w.message)] == [__file__]
+    [deep] = [w for w in caught if "precedes" in str(w.message)]  # met inside TorchRL's reset
+    assert not deep.filename.startswith(_LIBRARIES)
     assert str(w.message) == ("ObservationNorm precedes ParticleFilterTransform on ['radar']: the filter takes "
                               "normalised values for raw readings (its likelihood and estimate are then wrong); "
                               "place the normalising transform after the filter")

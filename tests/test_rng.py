@@ -58,6 +58,31 @@ def test_each_block_draws_its_rows_from_its_own_generator(kind, factor):
     assert torch.equal(rng.randn((4, 3), plain), torch.randn((4, 3), generator=torch.Generator().manual_seed(SEEDS[1])))
 
 
+@pytest.mark.parametrize("kind", ["randn", "rand", "multinomial", "multinomial-without-replacement"])
+def test_three_blocks_each_draw_their_own_rows(kind):
+    sizes, seeds = (2, 3, 4), (5, 6, 7)
+    probs = torch.rand(9, 6, generator=torch.Generator().manual_seed(0))
+
+    def draw(generator, rows=slice(None)):
+        if kind == "multinomial":
+            return rng.multinomial(probs[rows], 8, replacement=True, generator=generator)
+        if kind == "multinomial-without-replacement":  # torch's default
+            return rng.multinomial(probs[rows], 4, generator=generator)
+        return getattr(rng, kind)((probs[rows].shape[0], 5), generator)
+
+    together = draw(BlockGenerators([torch.Generator().manual_seed(s) for s in seeds], sizes))
+    starts = (0, 2, 5, 9)
+    for k, seed in enumerate(seeds):
+        rows = slice(starts[k], starts[k + 1])
+        assert torch.equal(together[rows], draw(torch.Generator().manual_seed(seed), rows))
+    if kind == "multinomial-without-replacement":
+        assert all(len(set(r.tolist())) == 4 for r in together)
+
+
+def test_select_of_rows_in_the_first_block_only_gives_the_others_none():
+    assert _blocks().select(torch.tensor([0, 3]), 8).sizes == [2, 0]
+
+
 def test_a_block_of_no_rows_draws_nothing():
     blocks = _blocks(sizes=(0, 3))
     x = rng.randn((6, 2), blocks)
@@ -88,18 +113,23 @@ def test_select_counts_the_rows_of_each_block():
 
 
 @pytest.mark.parametrize("bad, message", [
-    (lambda: BlockGenerators([], []), "at least one generator"),
+    (lambda: BlockGenerators([], []), "^BlockGenerators needs at least one generator, got none$"),
     (lambda: BlockGenerators([torch.Generator()], [1, 2]), "one size per generator"),
-    (lambda: BlockGenerators([torch.Generator(), 3], [1, 2]), "torch.Generator"),
+    (lambda: BlockGenerators([torch.Generator(), 3], [1, 2]),
+     "^BlockGenerators takes torch.Generator objects, got int$"),
     (lambda: BlockGenerators([torch.Generator()], [1.5]), "must be ints, got \\[1.5\\]"),
     (lambda: BlockGenerators([torch.Generator()] * 2, [-1, 2]), "got \\[-1, 2\\]"),
     (lambda: BlockGenerators([torch.Generator()] * 2, [0, 0]), "positive total"),
     (lambda: rng.randn((7, 2), _blocks()), "7 leading rows .* multiple of their total 8"),
-    (lambda: rng.randn((), _blocks()), "one number"),
+    (lambda: rng.randn((), _blocks()), "^a draw of one number cannot be split into blocks of rows: BlockGenerators "
+                                        "needs a draw with a leading batch dim$"),
     (lambda: rng.multinomial(torch.ones(8, 2, 3), 1, True, _blocks()), "\\[R, N\\], got \\(8, 2, 3\\)"),
     (lambda: _blocks().select(torch.tensor([3, 1]), 8), "ascending"),
     (lambda: _blocks().select(torch.tensor([1, 1]), 8), "distinct"),
     (lambda: _blocks().select(torch.tensor([1, 8]), 8), "within the batch's 8 rows"),
+    (lambda: _blocks().select(torch.tensor([0, 2, 1]), 8), "ascending"),
+    (lambda: _blocks().select(torch.tensor([-1, 2, 3]), 8), "within the batch's 8 rows"),
+    (lambda: _blocks().select(torch.tensor([1, 3, 8]), 8), "within the batch's 8 rows"),
     (lambda: rng.randn((8, 2), _blocks(), dim=1), "dim must be 0 .* or -1"),
     (lambda: _blocks().set_state([torch.Generator().get_state()]), "expected 2 generator states, got 1"),
 ])
