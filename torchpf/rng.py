@@ -100,7 +100,7 @@ class BlockGenerators:
                              f"them) within the batch's {total_rows} rows")
         ends = torch.tensor(self.sizes, device=rows.device).cumsum(0) * factor
         counts = torch.bincount(torch.bucketize(rows, ends, right=True), minlength=len(self.sizes))
-        return BlockGenerators(self.generators, counts[: len(self.sizes)].tolist())
+        return BlockGenerators(self.generators, counts.tolist())  # rows < total_rows: no count past the last block
 
     def get_state(self) -> list[Tensor]:
         """Each generator's state (``torch.Generator.get_state``), in block order."""
@@ -146,15 +146,21 @@ def select(generator, rows: Tensor, total_rows: int):
     return generator
 
 
+def _row_slices(generator: BlockGenerators, rows: int):
+    """``(slice of the leading rows, generator)`` of each block that has rows, in order."""
+    start = 0
+    for g, n in generator.blocks(rows):
+        if n:
+            yield slice(start, start + n), g
+        start += n
+
+
 def _by_block(out: Tensor, generator: BlockGenerators, fill) -> Tensor:
     if out.dim() == 0:
         raise ValueError("a draw of one number cannot be split into blocks of rows: BlockGenerators needs "
                          "a draw with a leading batch dim")
-    start = 0
-    for g, n in generator.blocks(out.shape[0]):
-        if n:
-            fill(out[start:start + n], g)
-        start += n
+    for rows, g in _row_slices(generator, out.shape[0]):
+        fill(out[rows], g)
     return out
 
 
@@ -190,10 +196,6 @@ def multinomial(probs: Tensor, num_samples: int, replacement: bool = False, gene
     if probs.dim() != 2:
         raise ValueError(f"multinomial with BlockGenerators needs probs of shape [R, N], got {tuple(probs.shape)}")
     out = torch.empty((probs.shape[0], num_samples), dtype=torch.long, device=probs.device)
-    start = 0
-    for g, n in generator.blocks(probs.shape[0]):
-        if n:
-            torch.multinomial(probs[start:start + n], num_samples, replacement=replacement, generator=g,
-                              out=out[start:start + n])
-        start += n
+    for rows, g in _row_slices(generator, probs.shape[0]):
+        torch.multinomial(probs[rows], num_samples, replacement=replacement, generator=g, out=out[rows])
     return out
