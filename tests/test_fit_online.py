@@ -10,6 +10,7 @@ import math
 
 import pytest
 import torch
+from torch.optim.optimizer import register_optimizer_step_pre_hook
 from torchrl.envs import TransformedEnv
 
 from envs.grid import GridNavEnv
@@ -163,6 +164,9 @@ def test_state_dict_round_trip_resumes_the_fit_exactly(twin_used):
     ({"lr": 0.0}, "lr must be a finite number > 0, got 0.0"),
     ({"lr": math.nan}, "lr must be a finite number > 0, got nan"),
     ({"lr": -1}, "lr must be a finite number > 0, got -1"),
+    ({"lr": True}, "lr must be a finite number > 0, got True"),
+    ({"lr": math.inf}, "lr must be a finite number > 0, got inf"),
+    ({"betas": (0.9, True)}, r"betas must be two numbers in \[0, 1\), got \(0.9, True\)"),
     ({"betas": (1.0, 0.9)}, r"betas must be two numbers in \[0, 1\), got \(1.0, 0.9\)"),
     ({"betas": (0.9,)}, r"betas must be two numbers in \[0, 1\), got \(0.9,\)"),
 ])
@@ -174,8 +178,9 @@ def test_bad_settings_are_refused_naming_the_value(kwargs, match):
 def test_bad_uses_are_refused():
     with pytest.raises(ValueError, match="fit_noise must be a torchpf.fit.OnlineNoiseFit or None, got str"):
         ParticleFilterTransform(fit_noise="yes")
-    with pytest.raises(ValueError, match="guess must be a finite number > 0, got 0"):
-        learnable_observation(GridNavEnv().state_space_model(), guess=0)
+    for guess in (0, True, math.inf, math.nan, "2"):
+        with pytest.raises(ValueError, match=f"^guess must be a finite number > 0, got {guess!r}$"):
+            learnable_observation(GridNavEnv().state_space_model(), guess=guess)
     with pytest.raises(ValueError, match="no learnable parameter"):  # the env's own model has fixed scales
         TransformedEnv(GridNavEnv(batch_size=[2]), ParticleFilterTransform(num_particles=10,
                                                                            fit_noise=OnlineNoiseFit())).reset()
@@ -222,3 +227,181 @@ def test_docstring_example_runs():
     import torchpf.fit
 
     assert doctest.testmod(torchpf.fit, raise_on_error=False).failed == 0
+
+
+# -- the optimiser step, by hand -----------------------------------------------------------------------------
+def _linear_model(obs_sigma=(0.5, 2.0)):
+    """A 2-D random walk seen directly: the score of log sigma_j is ``sum_i w_i ((z_j - s_ij)^2 / sigma_j^2 - 1)``.
+    Its process sigma is learnable too, and gets no gradient from a reading."""
+    from torchpf.models import GaussianPrior, LinearGaussianDynamics, LinearGaussianObservation, StateSpaceModel
+
+    return StateSpaceModel(GaussianPrior([0.0, 0.0], 1.0), LinearGaussianDynamics(2, 0.3, learnable=True),
+                           LinearGaussianObservation(2, list(obs_sigma), learnable=True))
+
+
+def _step_states(gen, rows=3, particles=4, collapsed=()):
+    from torchpf import FilterState
+
+    particles_ = torch.randn(rows, particles, 2, generator=gen)
+    log_w = torch.log_softmax(torch.randn(rows, particles, generator=gen), -1)
+    before = FilterState(particles_, log_w, torch.zeros(rows), torch.zeros(rows, dtype=torch.long))
+    collapses = torch.zeros(rows, dtype=torch.long)
+    collapses[list(collapsed)] = 1
+    after = FilterState(particles_, log_w, torch.zeros(rows), collapses)
+    return before, after, torch.randn(rows, 2, generator=gen) * 2
+
+
+def _score(after, z, sigma, rows):
+    w = after.log_weights.exp()[rows]  # [R, N]
+    r2 = (z[rows, None, :] - after.particles[rows]) ** 2 / sigma**2  # [R, N, 2]
+    return (w[..., None] * (r2 - 1)).sum(dim=(0, 1))  # d/d log sigma, summed over the rows
+
+
+def test_the_optimiser_ascends_the_mean_per_row_score_of_each_window_and_starts_the_next_afresh():
+    model = _linear_model()
+    fit = OnlineNoiseFit(every=2, lr=0.1, betas=(0.5, 0.6))
+    obs_log, proc_log = model.observation.scale.log, model.dynamics.scale.log
+    proc_before = proc_log.detach().clone()
+    seen = []
+
+    def hook(opt, args, kwargs):
+        seen.append((opt.param_groups[0]["lr"], opt.param_groups[0]["betas"],
+                     [None if p.grad is None else p.grad.clone() for p in opt.param_groups[0]["params"]]))
+
+    handle = register_optimizer_step_pre_hook(hook)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        sigma = model.observation.scale().detach().clone()
+        # window 1: 3 rows, row 1 collapses (adds nothing), then 4 rows: 2 + 4 rows counted
+        b1, a1, z1 = _step_states(gen, collapsed=(1,))
+        b2, a2, z2 = _step_states(gen, rows=4)
+        z1[1] = float("nan")  # the collapsed row's reading is NaN: it must not reach the sums
+        fit.update(model, b1, a1, z1)
+        assert (fit.updates, fit._pending, fit._count) == (0, 1, 2)
+        fit.update(model, b2, a2, z2)
+        expected = -(_score(a1, z1, sigma, [0, 2]) + _score(a2, z2, sigma, slice(None))) / 6
+        assert len(seen) == 1 and seen[0][:2] == (0.1, (0.5, 0.6))
+        assert seen[0][2][0] is None  # the process sigma: no gradient from a reading, left as it is
+        torch.testing.assert_close(seen[0][2][1], expected, rtol=1e-5, atol=1e-6)
+        # Adam's first step moves each log sigma by lr * sign(gradient), against the gradient
+        torch.testing.assert_close(obs_log.detach(), sigma.log() - 0.1 * expected.sign(), rtol=0, atol=1e-6)
+        assert torch.equal(proc_log.detach(), proc_before)
+        assert obs_log.grad is None and proc_log.grad is None  # nothing left for a user's own backward
+        assert (fit.updates, fit._pending, fit._count, fit._sums) == (1, 0, 0, [None, None])
+        # window 2 starts from nothing: its gradient is its own rows' mean (3 + 3 rows)
+        sigma = model.observation.scale().detach().clone()
+        b3, a3, z3 = _step_states(gen)
+        b4, a4, z4 = _step_states(gen)
+        fit.update(model, b3, a3, z3)
+        fit.update(model, b4, a4, z4)
+        expected = -(_score(a3, z3, sigma, slice(None)) + _score(a4, z4, sigma, slice(None))) / 6
+        assert len(seen) == 2
+        torch.testing.assert_close(seen[1][2][1], expected, rtol=1e-5, atol=1e-6)
+        assert fit.updates == 2
+    finally:
+        handle.remove()
+
+
+def test_the_online_fit_defaults():
+    fit = OnlineNoiseFit()
+    assert (fit.every, fit.lr, fit.betas) == (10, 0.02, (0.9, 0.999))
+    assert (fit.updates, fit.skipped) == (0, 0)
+    assert fit.extra_repr() == "every=10, lr=0.02, betas=(0.9, 0.999)"
+    model = _linear_model()
+    assert learnable_observation(_linear_model(), guess=1.0) is not None
+    fresh = learnable_observation(model)  # the default guess keeps the scales
+    assert fresh is model and torch.allclose(model.observation.scale(), torch.tensor([0.5, 2.0]))
+
+
+def test_a_model_with_no_learnable_scale_is_refused_with_the_whole_message():
+    from torch import nn
+
+    fit = OnlineNoiseFit()
+    with pytest.raises(ValueError, match=r"^fit_noise: the model has no learnable parameter; pass the transform "
+                                         r"model= with learnable=True noise scales \(e.g. "
+                                         r"torchpf.fit.learnable_observation\(model\)\)$"):
+        fit.check(GridNavEnv().state_space_model())
+    assert fit.scale_vector(GridNavEnv().state_space_model()).shape == (0,)
+
+    class NoScale(nn.Module):
+        observation = nn.Identity()
+
+    with pytest.raises(ValueError, match="^Identity has no noise scale to make learnable$"):
+        learnable_observation(NoScale())
+
+
+def test_betas_of_zero_are_accepted_and_reach_adam():
+    model = _linear_model()
+    fit = OnlineNoiseFit(every=1, lr=0.1, betas=(0, 0.0))
+    assert fit.betas == (0.0, 0.0)
+    fit.update(model, *_step_states(torch.Generator().manual_seed(1)))
+    assert fit.updates == 1 and fit.get_extra_state()["optimizer"]["param_groups"][0]["betas"] == (0.0, 0.0)
+
+
+def test_windows_with_no_row_or_one_row_counted():
+    model = _linear_model()
+    sigma = model.observation.scale().detach().clone()
+    fit = OnlineNoiseFit(every=1)
+    gen = torch.Generator().manual_seed(2)
+    # every row collapsed: the window's gradient is a sum of zeros over no row; no optimiser step, scales kept
+    fit.update(model, *_step_states(gen, collapsed=(0, 1, 2)))
+    assert (fit.updates, fit._count) == (0, 0) and torch.equal(model.observation.scale().detach(), sigma)
+    # one row counted: a step
+    fit.update(model, *_step_states(gen, rows=1))
+    assert fit.updates == 1 and not torch.equal(model.observation.scale().detach(), sigma)
+    assert torch.isfinite(model.observation.scale()).all()
+
+
+def test_each_non_finite_step_counts_one_skip():
+    model = _linear_model()
+    fit = OnlineNoiseFit(every=10)
+    gen = torch.Generator().manual_seed(3)
+    for _ in range(3):
+        before, after, z = _step_states(gen)
+        fit.update(model, before, after._replace(particles=torch.full_like(after.particles, float("nan"))), z)
+    assert (fit.skipped, fit._pending, fit._count, fit.updates) == (3, 3, 0, 0)
+
+
+def test_several_filters_per_env_weight_each_filters_rows_by_its_own_collapse():
+    # [2 envs, 3 filters]: the (0, 1) filter collapsed and adds nothing; the sum is the other five's
+    model = _linear_model()
+    fit = OnlineNoiseFit(every=100)
+    before, after, z = _step_states(torch.Generator().manual_seed(4), rows=6)
+    shaped = [type(before)(*(t.reshape(2, 3, *t.shape[1:]) for t in state)) for state in (before, after)]
+    collapses = torch.zeros(2, 3, dtype=torch.long)
+    collapses[0, 1] = 1
+    fit.update(model, shaped[0], shaped[1]._replace(collapses=collapses), z.reshape(2, 3, 2))
+    sigma = model.observation.scale().detach()
+    assert fit._count == 5
+    torch.testing.assert_close(fit._sums[1], _score(after, z, sigma, [0, 2, 3, 4, 5]), rtol=1e-5, atol=1e-6)
+
+
+def test_a_new_model_takes_the_optimiser_state_on_and_the_same_model_keeps_its_optimiser():
+    first, second = _linear_model(), _linear_model()
+    fit = OnlineNoiseFit(every=1, lr=0.1)
+    gen = torch.Generator().manual_seed(5)
+    fit.update(first, *_step_states(gen))
+    fit.update(first, *_step_states(gen))
+    assert fit._bind(first)[1] is fit._bind(first)[1]  # bound once
+    moved = first.observation.scale.log.detach().clone()
+    fit.update(second, *_step_states(gen))  # e.g. the transform's model replaced by a copy: the fit goes on
+    state = fit.get_extra_state()["optimizer"]["state"]
+    assert state[1]["step"] == 3  # Adam's third step, its moments carried from the first model
+    assert torch.equal(first.observation.scale.log.detach(), moved)  # the old model is left alone
+    assert not torch.equal(second.observation.scale.log.detach(), _linear_model().observation.scale.log.detach())
+    assert fit._bind(second)[0][1] is second.observation.scale.log
+
+
+def test_the_state_of_an_unbound_fit_round_trips_before_any_model():
+    fit = OnlineNoiseFit(every=1, lr=0.1)
+    assert fit.get_extra_state() == {"updates": 0, "skipped": 0, "pending": 0, "count": 0, "sums": [],
+                                     "optimizer": None}
+    used = OnlineNoiseFit(every=1, lr=0.1)
+    model = _linear_model()
+    used.update(model, *_step_states(torch.Generator().manual_seed(6)))
+    saved = used.get_extra_state()
+    fresh = OnlineNoiseFit(every=1, lr=0.1)
+    fresh.set_extra_state(saved)  # no model yet: the optimiser's state waits for one
+    assert fresh.get_extra_state()["optimizer"] == saved["optimizer"] and fresh.updates == 1
+    fresh.update(_linear_model(), *_step_states(torch.Generator().manual_seed(7)))
+    assert fresh.get_extra_state()["optimizer"]["state"][1]["step"] == 2

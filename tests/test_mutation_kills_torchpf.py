@@ -1565,7 +1565,8 @@ def test_no_model_to_find_names_the_env_given():
     from torchpf.transforms import find_state_space_model
 
     with pytest.raises(ValueError, match=r"^cannot find a state-space model on TransformedEnv: it has no "
-                                         r"state_space_model\(\) method; pass model="):
+                                         r"state_space_model\(\) method; "
+                                         r"pass model= \(a torchpf.models.StateSpaceModel\)$"):
         find_state_space_model(TransformedEnv(PendulumEnv(), StepCounter()))
 
 
@@ -1661,6 +1662,9 @@ def test_the_transforms_filter_settings_reach_its_filter():
 def test_a_filter_transforms_default_keys():
     t = ParticleFilterTransform()
     assert (t.out_key, t.measurement_key, t.prefix, t.out_keys) == ("observation", "measurement", "pf", ["observation"])
+    k = KalmanFilterTransform()
+    assert (k.out_key, k.measurement_key, k.prefix, k.out_keys) == ("observation", "measurement", "kf", ["observation"])
+    assert t._seed is None and k._seed is None and t.generator is None and k.generator is None
 
 
 @pytest.mark.parametrize("kwargs, message", [
@@ -1693,27 +1697,41 @@ def _normalised_grid(inner, outer=None):
     return TransformedEnv(env, outer, auto_unwrap=False) if outer is not None else env
 
 
-def test_a_normaliser_before_the_filter_warns_once_with_the_whole_message_at_the_callers_line():
+def _harness_is_a_library(monkeypatch):
+    """A mutation tester's trampolines stand between the library's own frames: count them as library frames, so
+    the warning's line is the test's under the mutation run too."""
+    import importlib.util
+
+    import torchpf.transforms
+
+    spec = importlib.util.find_spec("mutmut")
+    if spec is not None and spec.submodule_search_locations:
+        monkeypatch.setattr(torchpf.transforms, "_LIBRARIES",
+                            torchpf.transforms._LIBRARIES + tuple(spec.submodule_search_locations))
+
+
+def test_a_normaliser_before_the_filter_warns_once_with_the_whole_message_at_the_callers_line(monkeypatch):
+    import inspect
     import warnings
 
     from torchrl.envs import Compose, ObservationNorm, UnsqueezeTransform
 
+    _harness_is_a_library(monkeypatch)
     norm = ObservationNorm(loc=0.0, scale=1.0, in_keys=["radar"])
     env = _normalised_grid(norm, ParticleFilterTransform(num_particles=8))  # the normaliser one env further in
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
+        line = inspect.currentframe().f_lineno + 1
         _ = env.transform.model
-    from torchpf.transforms import _LIBRARIES
-
     [w] = [w for w in caught if "precedes" in str(w.message)]
-    # the line that met it (this file, or a test harness's wrapper around it), not torchpf's, TorchRL's or torch's
-    assert w.category is UserWarning and not w.filename.startswith(_LIBRARIES)
+    assert w.category is UserWarning and (w.filename, w.lineno) == (__file__, line)  # this line, not a library's
     env = _normalised_grid(norm.clone(), ParticleFilterTransform(num_particles=8))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
+        line = inspect.currentframe().f_lineno + 1
         env.reset()
-    [deep] = [w for w in caught if "precedes" in str(w.message)]  # met inside TorchRL's reset
-    assert not deep.filename.startswith(_LIBRARIES)
+    [deep] = [w for w in caught if "precedes" in str(w.message)]  # met inside TorchRL's reset, frames deep
+    assert (deep.filename, deep.lineno) == (__file__, line)
     assert str(w.message) == ("ObservationNorm precedes ParticleFilterTransform on ['radar']: the filter takes "
                               "normalised values for raw readings (its likelihood and estimate are then wrong); "
                               "place the normalising transform after the filter")
@@ -1786,3 +1804,91 @@ def test_the_state_spec_keeps_the_envs_state_and_adds_the_filters_but_no_outputs
         ("pf", "_particles"): ((3, 16, 2), torch.float32), ("pf", "_log_weights"): ((3, 16), torch.float32),
         ("pf", "log_evidence"): ((3, 1), torch.float32), ("pf", "collapses"): ((3, 1), torch.int64)}
     assert env.full_observation_spec[("pf", "ess")].shape == (3, 1)  # a diagnostic: an output, not state
+    assert set(env.input_spec.keys()) == {"full_state_spec", "full_action_spec"}  # nothing else in the input spec
+
+
+class _CudaLabelled(torch.Generator):
+    """A CPU generator labelled with a GPU device: the device comparisons without a GPU."""
+
+    def __new__(cls, index):
+        gen = super().__new__(cls)
+        gen._index = index
+        return gen
+
+    def __init__(self, index):
+        super().__init__()
+
+    @property
+    def device(self):
+        return torch.device("cuda", self._index)
+
+
+def test_a_generator_is_on_a_device_of_the_same_index_or_of_any_index_when_none_is_asked():
+    from torchpf.transforms import _same_device
+
+    assert _same_device(_CudaLabelled(0), torch.device("cuda"))  # "cuda": any index
+    assert _same_device(_CudaLabelled(0), torch.device("cuda", 0))
+    assert not _same_device(_CudaLabelled(0), torch.device("cuda", 1))
+    assert not _same_device(_CudaLabelled(1), torch.device("cuda", 0))
+
+
+def test_a_mask_only_partial_reset_of_several_filters_per_env_draws_each_blocks_rows_from_its_generator():
+    from torchpf import BlockGenerators
+
+    def fresh(mask, generator, z):
+        pf = ParticleFilterTransform(transform_model((3,)), num_particles=8)
+        pf.generator = generator
+        return mask_reset(pf, mask, z)["pf", "_particles"][mask]
+
+    z = torch.randn(6, 3, 2, generator=gen(81))  # 6 envs x 3 filters: blocks of 4 and 2 envs
+    mask = torch.tensor([False, True, False, True, True, False])
+    together = fresh(mask, BlockGenerators([gen(1), gen(2)], [4, 2]), z)
+    alone = torch.cat([fresh(mask[:4], gen(1), z[:4]), fresh(mask[4:], gen(2), z[4:])])
+    assert together.shape == (3, 3, 8, 2) and torch.equal(together, alone)
+
+
+def test_an_input_spec_without_a_state_spec_gets_one_holding_the_filter_state():
+    from torchrl.data import Composite
+    from torchrl.envs import TransformedEnv
+
+    from envs.grid import GridNavEnv
+
+    env = TransformedEnv(GridNavEnv(batch_size=[3]), ParticleFilterTransform(num_particles=10))
+    spec = env.base_env.input_spec.clone()
+    spec["full_state_spec"] = None
+    out = env.transform.transform_input_spec(spec)["full_state_spec"]
+    assert isinstance(out, Composite) and out.shape == (3,)
+    assert set(out.keys(True, True)) == {("pf", "_particles"), ("pf", "_log_weights"), ("pf", "log_evidence"),
+                                         ("pf", "collapses")}
+
+
+def test_a_model_that_reads_its_key_its_own_way_gets_the_missing_key_message_too():
+    from envs.car import CarEnv
+
+    model = CarEnv(batch_size=[2]).state_space_model()  # its measurement() reshapes the reading it gets
+    td = TensorDict({"radar": torch.zeros(2, 5)}, batch_size=[2])
+    with pytest.raises(ValueError, match=re.escape("ParticleFilterTransform: the model's observation_key "
+                                                   "'observation' is not in the env's output (keys: ['radar'])")):
+        ParticleFilterTransform(model, 8)._reset(None, td)
+
+
+def test_a_generator_on_another_device_is_replaced_by_one_of_the_same_seed_and_blocks_are_refused():
+    from torchpf import BlockGenerators
+
+    pf = ParticleFilterTransform(transform_model(), 8, seed=5)
+    pf.generator = _CudaLabelled(0)  # as if the transform had run on a GPU and now reads CPU readings
+    gen = pf._generator(torch.device("cpu"))
+    assert gen is pf.generator and type(gen) is torch.Generator and gen.device == torch.device("cpu")
+    assert gen.initial_seed() == 5
+    pf.generator = BlockGenerators([_CudaLabelled(0), _CudaLabelled(0)], [2, 2])
+    with pytest.raises(ValueError, match=re.escape("the filter's BlockGenerators are on cuda:0, its readings on "
+                                                   "cpu: give it generators on the readings' device")):
+        pf._generator(torch.device("cpu"))
+
+
+def test_a_given_model_that_cannot_be_filtered_says_so_when_asked_for_the_in_keys():
+    model = transform_model()
+    model.num_particles = 0  # the model's own particle count, used when the transform is given none
+    with pytest.raises(ValueError, match="^num_particles must be a positive int, got 0$"):
+        _ = ParticleFilterTransform(model).in_keys  # not [] as for a transform with no model yet
+    assert ParticleFilterTransform().in_keys == []

@@ -112,7 +112,15 @@ def test_second_call_reuses_every_finished_unit(tiny):
     after = units(out)
     assert all(after[n]["status"] == "reused" for n, u in before.items() if u["status"] == "done")
     assert metrics.stat().st_mtime_ns == mtime
-    assert "| qtable | 6 | 6 | 0 | 6 | 0 |" in (out / "REPORT.md").read_text()
+    text = (out / "REPORT.md").read_text()
+    assert "| qtable | 6 | 6 | 0 | 6 | 0 |" in text
+    # the time each unit took when it ran is kept by the invocations that reuse it, and summed per stage
+    for name, u in before.items():
+        assert u["ran_s"] == u["wall_s"] > 0 and after[name]["ran_s"] == u["wall_s"] and after[name]["wall_s"] == 0
+    ran = sum(u["wall_s"] for u in before.values() if u["meta"]["stage"] == "qtable")
+    assert f"| qtable | 6 | 6 | 0 | 6 | 0 | 0 | 0.0 | {ran:.1f} |" in text
+    reproduce.main(["--scale", "tiny", "--out", str(out), "--quiet", "--record-only"])
+    assert all(r["ran_s"] == before[n]["wall_s"] for n, r in units(out).items())
 
 
 def test_interrupted_unit_resumes_from_its_checkpoint(tiny):
@@ -136,6 +144,9 @@ def test_help_hides_the_test_scale(capsys):
         reproduce.main(["--help"])
     text = capsys.readouterr().out
     assert "quick" in text and "tiny" not in text
+    flat = " ".join(text.split())
+    assert "(default: paper)" in flat and "(default: the scale's)" in flat
+    assert not re.search(r"\(default: [^)]*\) \(default:", flat)  # each flag says its default once
 
 
 @pytest.mark.parametrize("argv, words", [

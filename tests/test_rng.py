@@ -150,6 +150,44 @@ def test_clone_and_seeding_give_independent_generators():
     assert torch.equal(one.get_state(), torch.Generator().manual_seed(5).get_state())
 
 
+class _ElsewhereGenerator(torch.Generator):
+    """A CPU generator that says it lives on a GPU: the device check without one."""
+
+    @property
+    def device(self):
+        return torch.device("cuda", 0)
+
+
+def test_generators_on_two_devices_are_refused_naming_them():
+    with pytest.raises(ValueError, match=r"^the generators of BlockGenerators must share one device, "
+                                         r"got \['cpu', 'cuda:0'\]$"):
+        BlockGenerators([torch.Generator(), _ElsewhereGenerator()], [1, 1])
+    assert BlockGenerators([torch.Generator(), torch.Generator()], [1, 1]).device == torch.device("cpu")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rows_last_draws_keep_the_dtype_and_every_lead_dim(dtype):
+    # three dims, rows last: each block's columns are one [2, 3, n] draw of its own, in the dtype asked
+    x = rng.randn((2, 3, 8), _blocks(), dtype=dtype, dim=-1)
+    assert x.dtype == dtype and x.shape == (2, 3, 8)
+    for k in range(2):
+        assert torch.equal(x[..., _rows(k)], torch.randn((2, 3, SIZES[k]), generator=_alone(k), dtype=dtype))
+    # no rows at all: an empty draw of the shape and dtype asked, nothing drawn
+    blocks = _blocks()
+    empty = rng.randn((2, 0), blocks, dtype=dtype, dim=-1)
+    assert empty.shape == (2, 0) and empty.dtype == dtype
+    assert torch.equal(blocks.generators[0].get_state(), _alone(0).get_state())
+
+
+def test_seeding_with_no_seed_takes_one_int64_draw_of_the_global_generator():
+    torch.manual_seed(3)
+    expected = int(torch.empty((), dtype=torch.int64).random_().item())
+    torch.manual_seed(3)
+    assert rng.seeded(torch.Generator(), None).initial_seed() == expected
+    torch.manual_seed(3)
+    assert rng.seeded(_blocks(), None).initial_seed() == expected
+
+
 # -- the filter ----------------------------------------------------------------------------------------------
 def _forced(state: FilterState, log_weights: Tensor) -> FilterState:
     return FilterState(state.particles, log_weights, state.log_evidence, state.collapses)

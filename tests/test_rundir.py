@@ -190,3 +190,19 @@ def test_json_is_atomic_and_writes_undefined_numbers_as_null(tmp_path):
     assert json.loads((tmp_path / "m.json").read_text())["a"] == 1
     assert [p.name for p in tmp_path.iterdir()] == ["m.json"]
     assert os.path.getsize(tmp_path / "m.json") > 0
+
+
+def test_random_bytes_of_every_kind_give_one_line_naming_the_file(tmp_path):
+    # Garbage fails inside torch's data-only unpickler in many ways (IndexError, UnicodeDecodeError, an empty
+    # pop...): each must be the one-line error, never a traceback. 200 blobs hit at least 4 kinds on torch 2.13.
+    rng = random.Random(0)
+    path = tmp_path / "checkpoint.pt"
+    kinds = set()
+    for _ in range(200):
+        path.write_bytes(bytes(rng.getrandbits(8) for _ in range(500)))
+        with pytest.raises(RunError) as err:
+            load_tensors(path)
+        message = str(err.value)
+        assert message.startswith(f"{path}: ") and "\n" not in message
+        kinds.add(message.split("corrupt: ", 1)[-1][:20] if "corrupt: " in message else "refused")
+    assert len(kinds) >= 4

@@ -117,10 +117,11 @@ def _flat_transforms(transform: Transform):
 _LIBRARIES = tuple(str(Path(m.__file__).parent) for m in (torch, torchrl, tensordict)) + (str(Path(__file__).parent),)
 
 
-def _outside_libraries() -> int:
-    """The ``stacklevel`` of the first caller outside torch, TorchRL, tensordict and torchpf: a warning then
-    points to the user's line, however deep in an env's reset it was found."""
-    frame, level = sys._getframe(2), 2  # level 1 is the function that warns
+def _outside_libraries(frame) -> int:
+    """The ``stacklevel``, for a warning issued in ``frame`` (``sys._getframe()`` of the function that warns), of
+    the first caller outside torch, TorchRL, tensordict and torchpf: the warning then points to the user's line,
+    however deep in an env's reset it was found."""
+    level = 1
     while frame is not None and frame.f_code.co_filename.startswith(_LIBRARIES):
         frame, level = frame.f_back, level + 1
     return level
@@ -153,8 +154,7 @@ class _FilterTransform(Transform):
     private_fields: tuple[str, ...]
     diagnostic_fields: tuple[str, ...] = ("log_evidence", "collapses")  # per-row scalars: [*B, 1]
 
-    def __init__(self, model=None, *, out_key="observation", measurement_key="measurement",
-                 prefix: str = "pf", seed: int | None = None):
+    def __init__(self, model, *, out_key, measurement_key, prefix: str, seed: int | None):  # the subclasses' defaults
         for name, key in (("out_key", out_key), ("measurement_key", measurement_key)):
             if not isinstance(key, (str, tuple)) or not key or (
                     isinstance(key, tuple) and not all(isinstance(k, str) and k for k in key)):
@@ -216,8 +216,8 @@ class _FilterTransform(Transform):
         """The model if it is given or can be found now (``None`` before the transform is attached)."""
         if "model" in self._modules or self.__dict__["_derived"] is not None:
             return self.model
-        try:
-            return self.model if self.parent is not None else None
+        try:  # from the parent env: no parent, or none with a model, raises
+            return self.model
         except ValueError:
             return None
 
@@ -237,7 +237,7 @@ class _FilterTransform(Transform):
                     warnings.warn(f"{type(t).__name__} precedes {type(self).__name__} on {sorted(hit, key=str)}: "
                                   "the filter takes normalised values for raw readings (its likelihood and "
                                   "estimate are then wrong); place the normalising transform after the filter",
-                                  UserWarning, stacklevel=_outside_libraries())
+                                  UserWarning, stacklevel=_outside_libraries(sys._getframe()))
             env = env.base_env
 
     # -- TorchRL's parent bookkeeping: a model found from the env belongs to that env ----------------
@@ -405,13 +405,10 @@ class _FilterTransform(Transform):
         if reset is None or bool(reset.all()):
             state = flt.init(batch + model.batch_shape, observation=observation, generator=gen)
             return self._write(tensordict_reset, state, model, flt)
-        env_mask = _shaped(reset, batch)
-        old = self._read_state(tensordict, model)
-        if old is not None:  # the state was passed in: the rows not reset are kept bit for bit
-            mask = env_mask.reshape(*batch, *([1] * len(model.batch_shape))).expand(batch + model.batch_shape)
-            state = flt.reset(old, mask, observation=observation, generator=gen)
-            return self._write(tensordict_reset, state, model, flt)
-        return self._write_fresh_rows(tensordict_reset, env_mask, observation, model, flt, gen)
+        # Some rows: fresh filters for those only. TorchRL's EnvBase.reset keeps the other rows of the tensordict
+        # it was given when it merges this output in, so their filters go on bit for bit whether or not that
+        # tensordict holds their state (which is therefore not read here).
+        return self._write_fresh_rows(tensordict_reset, _shaped(reset, batch), observation, model, flt, gen)
 
     def _write_fresh_rows(self, td: TensorDictBase, env_mask: Tensor, observation: Tensor, model, flt,
                           generator) -> TensorDictBase:

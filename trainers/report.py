@@ -93,7 +93,8 @@ def load_units(out: Path) -> list[dict]:
         for k in seeds:
             records.append(r | {"name": f"{r['name']}/seed-{k}", "out": f"{r['out']}/seed-{k}",
                                 "meta": r["meta"] | {"seed": k}, "seeds": None,
-                                "wall_s": (r.get("wall_s") or 0.0) / len(seeds)})
+                                "wall_s": (r.get("wall_s") or 0.0) / len(seeds),
+                                "ran_s": None if r.get("ran_s") is None else r["ran_s"] / len(seeds)})
     for r in records:
         run = RunDir(out / r["out"])
         try:
@@ -374,6 +375,8 @@ def build(out: Path | str) -> dict:
                            **{s: sum(r.get("status") == s for r in rs)
                               for s in ("done", "reused", "failed", "pending")},
                            "wall_s": sum(r.get("wall_s") or 0.0 for r in rs),
+                           "ran_s": sum(r["ran_s"] for r in rs if r.get("ran_s") is not None),
+                           "untimed": sum(r.get("ran_s") is None and r["metrics"] is not None for r in rs),
                            "problems": [f"{r['name']}: {r['problem']}" for r in rs
                                         if r.get("problem") and r.get("status") != "pending"]})
     return json_ready({"scale": plan["scale"], "command": plan["command"], "written": dt.datetime.now().astimezone()
@@ -498,10 +501,10 @@ def render(report: dict) -> str:
               f"- machine: {m['cpu']}, {m['cores']} cores, {m['platform']}",
               "- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()), "",
               "| stage | runs | finished | ran now | reused | failed | not run (stopped before) "
-              "| wall time of the runs made now (s) |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+              "| wall time of the runs made now (s) | wall time of every finished run, now or before (s) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     lines += [f"| {s['stage']} | {s['units']} | {s['finished']} | {s['done']} | {s['reused']} | {s['failed']} | "
-              f"{s['pending']} | {s['wall_s']:.1f} |" for s in report["stages"]]
+              f"{s['pending']} | {s['wall_s']:.1f} | {ran_cell(s)} |" for s in report["stages"]]
     if (run := report.get("invocation")) and run.get("how") and run.get("wall_s") is not None:
         lines += ["", f"The last invocation ran its units {run['how']} in {run['wall_s']:.0f} s of wall time; the wall "
                   "times of the runs made then add up to the time they would take one after another."]
@@ -511,6 +514,13 @@ def render(report: dict) -> str:
     lines += ["", "Timings come from a shared machine unless said otherwise; other work running at the same time "
               "slows them.", ""]
     return "\n".join(lines)
+
+
+def ran_cell(stage: dict) -> str:
+    """The stage's recorded wall time, and how many of its finished runs no invocation timed."""
+    if stage["untimed"] and stage["untimed"] == stage["finished"]:
+        return "not timed"
+    return f"{stage['ran_s']:.1f}" + (f" ({stage['untimed']} runs not timed)" if stage["untimed"] else "")
 
 
 def write(out: Path | str) -> Path:

@@ -24,6 +24,7 @@ where it stopped. ``OUT/units.json`` records every unit and how it went; the rep
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 import time
@@ -71,15 +72,19 @@ def build_parser(stages: list[str], scales: dict) -> cli.OneLineParser:
                           "tables beside the paper's numbers, the figures, a computed verdict per claim, machine, "
                           "versions and wall times. Finished units in OUT are reused, interrupted ones resumed.")
     p.add_argument("--quick", action="store_true", help="every stage in a few minutes (--scale quick)")
-    p.add_argument("--scale", choices=list(scales), metavar="{" + ",".join(shown) + "}", default=None,
+    p.add_argument("--scale", choices=list(scales), metavar="{" + ",".join(shown) + "}",
+                   default=argparse.SUPPRESS,
                    help="; ".join(f"{n}: {scales[n]['description']}" for n in shown) + " (default: paper)")
-    p.add_argument("--seeds", type=cli.positive_int, help="seeds per stage (default: the scale's)")
+    p.add_argument("--seeds", type=cli.positive_int, default=argparse.SUPPRESS,
+                   help="seeds per stage (default: the scale's)")
     p.add_argument("--seed", type=cli.seed_int, default=0, help="first seed")
     p.add_argument("--stages", nargs="+", choices=stages, default=list(stages), help="stages to run")
     p.add_argument("--workers", type=cli.non_negative_int, default=os.cpu_count() or 1,
                    help="units at once on a local Ray, one CPU and one torch thread each (0: one after another "
                         "in this process, without Ray)")
-    p.add_argument("--address", default=None, help="a Ray cluster to run the units on: auto or ray://HOST:PORT")
+    p.add_argument("--address", default=argparse.SUPPRESS,
+                   help="a Ray cluster to run the units on: auto or ray://HOST:PORT (default: none, a local Ray of "
+                        "--workers)")
     p.add_argument("--out", default="results", help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--record-only", action="store_true",
@@ -87,18 +92,28 @@ def build_parser(stages: list[str], scales: dict) -> cli.OneLineParser:
     return p
 
 
+def ran_s(record: dict) -> float | None:
+    """The wall time of the run that made a unit's results, from its record in ``units.json``: this invocation's
+    time if it ran the unit, else the time an earlier invocation recorded (``None``: never recorded)."""
+    if record.get("status") == "done":
+        return record.get("wall_s")
+    return record.get("ran_s") if record.get("status") in ("reused", "earlier") else None
+
+
 def main(argv: list[str] | None = None) -> Path:
     argv = sys.argv[1:] if argv is None else list(argv)
     stages, scales = load_scales()
     args = build_parser(stages, scales).parse_args(argv)
-    if args.quick and args.scale not in (None, "quick"):
-        cli.fail(PROG, f"--quick conflicts with --scale {args.scale}")
-    scale = "quick" if args.quick else args.scale or "paper"
+    asked = getattr(args, "scale", None)  # not set: paper, or quick with --quick
+    if args.quick and asked not in (None, "quick"):
+        cli.fail(PROG, f"--quick conflicts with --scale {asked}")
+    scale = "quick" if args.quick else asked or "paper"
+    address = getattr(args, "address", None)
     out = cli.writable_dir(Path(args.out), PROG)
     units = []
     for stage in args.stages:
         settings = scales[scale][stage]
-        count = args.seeds or settings.get("seeds")
+        count = getattr(args, "seeds", None) or settings.get("seeds")
         seeds = None if count is None else list(range(args.seed, args.seed + count))
         units += stage_units(stage, out, settings, seeds)
     print(f"[reproduce] scale {scale}: {len(units)} units in stages {' '.join(args.stages)} -> {out}", flush=True)
@@ -108,14 +123,18 @@ def main(argv: list[str] | None = None) -> Path:
         earlier = []
     kept = [r | {"status": "earlier"} for r in earlier if r["meta"].get("stage") not in args.stages]
     records = {u.name: {"name": u.name, "trainer": u.trainer, "out": str(u.out.relative_to(out)), "meta": u.meta,
-                        "seeds": u.seeds, "status": "pending", "error": None, "wall_s": None} for u in units}
-    how = (None if args.record_only else f"on the Ray cluster at {args.address}" if args.address
+                        "seeds": u.seeds, "status": "pending", "error": None, "wall_s": None, "ran_s": None}
+               for u in units}
+    ran_before = {r["name"]: ran_s(r) for r in earlier}
+    how = (None if args.record_only else f"on the Ray cluster at {address}" if address
            else f"on a local Ray with {args.workers} workers" if args.workers else "one after another in one process")
     start = time.perf_counter()
 
     def record(unit=None, result=None) -> None:  # after every unit: an interrupted run leaves its record behind
         if unit is not None:
             records[unit.name].update({k: result[k] for k in ("status", "error", "wall_s")})
+            records[unit.name]["ran_s"] = (result["wall_s"] if result["status"] == "done" else
+                                           ran_before.get(unit.name) if result["status"] == "reused" else None)
         write_json(out / "units.json", {"scale": scale, "command": " ".join([PROG, *argv]),
                                         "units": [*records.values(), *kept],
                                         "invocation": {"how": how, "wall_s": time.perf_counter() - start}})
@@ -129,7 +148,7 @@ def main(argv: list[str] | None = None) -> Path:
             record(u, results[u.name])
     else:
         try:
-            results = experiments.run_units(units, workers=args.workers, address=args.address,
+            results = experiments.run_units(units, workers=args.workers, address=address,
                                             progress=not args.quiet, on_result=record)
         except ValueError as exc:
             cli.fail(PROG, exc)

@@ -22,7 +22,6 @@ import random
 import sys
 import tempfile
 import time
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -116,7 +115,7 @@ def load_tensors(path: Path, map_location=None) -> Any:
     except pickle.UnpicklingError as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else "not data"
         raise RunError(f"{path}: refused, it holds more than tensors and plain values ({first})") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError, KeyError) as exc:
+    except Exception as exc:  # garbage bytes fail inside the unpickler in many ways (IndexError, struct.error...)
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise RunError(f"{path}: not a readable checkpoint (truncated or corrupt: {first})") from None
 
