@@ -84,6 +84,11 @@ def test_claims_carry_their_data_and_verdicts(tiny):
         success["a"]["mean"] - success["b"]["mean"])
     assert claims["qtable.late_cv"]["higher_is_better"] is False
     assert claims["qtable.early_cv"]["a"]["arm"] == "none"  # the paper's text: the unfiltered CV is the higher
+    # the verdict table gives each claim's effect size and how many runs each arm had
+    row = next(line for line in (out / "REPORT.md").read_text().splitlines()
+               if line.startswith("| Q-learning: filtering raises the success rate"))
+    d = success["difference"]["effect_size"]
+    assert f"effect size (Cohen's d of the paired differences) {reproduce.report.number(d)}; n = 2 and 2 seeds" in row
     # NEAT: the per-radar filter and the pose filter, each against no filter, from the per-seed runs of the units
     for arm, suffix in (("pf", ""), ("pose", ".pose")):
         best = claims[f"neat.best{suffix}@20 deg / 50 px"]

@@ -448,6 +448,10 @@ def evidence(c: dict) -> str:
             f"difference {number(d['diff'], pct)} "
             f"[{number(d['lo'], pct)}, {number(d['hi'], pct)}], p = {number(d['p'])} ({c['method']}; "
             f"{'higher' if c['higher_is_better'] else 'lower'} is better)")
+    over = "episodes" if c["method"].startswith("Newcombe") else "seeds"
+    size = ("Cohen's h" if over == "episodes" else "Cohen's d of the paired differences" if d.get("paired")
+            else "Cohen's d")
+    text += f"; effect size ({size}) {number(d.get('effect_size'))}; n = {c['a']['n']} and {c['b']['n']} {over}"
     if c.get("seeds_to_decide"):
         text += f"; about {c['seeds_to_decide']} seeds per arm would decide an effect this size"
     return text
