@@ -13,6 +13,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from tests.labelled_generators import CudaLabelled
 from torchpf import KalmanFilter, KalmanFilterTransform, ParticleFilterTransform
 from torchpf.fit import OnlineNoiseFit
 from torchpf.kalman import check_model
@@ -1807,29 +1808,13 @@ def test_the_state_spec_keeps_the_envs_state_and_adds_the_filters_but_no_outputs
     assert set(env.input_spec.keys()) == {"full_state_spec", "full_action_spec"}  # nothing else in the input spec
 
 
-class _CudaLabelled(torch.Generator):
-    """A CPU generator labelled with a GPU device: the device comparisons without a GPU."""
-
-    def __new__(cls, index):
-        gen = super().__new__(cls)
-        gen._index = index
-        return gen
-
-    def __init__(self, index):
-        super().__init__()
-
-    @property
-    def device(self):
-        return torch.device("cuda", self._index)
-
-
 def test_a_generator_is_on_a_device_of_the_same_index_or_of_any_index_when_none_is_asked():
     from torchpf.transforms import _same_device
 
-    assert _same_device(_CudaLabelled(0), torch.device("cuda"))  # "cuda": any index
-    assert _same_device(_CudaLabelled(0), torch.device("cuda", 0))
-    assert not _same_device(_CudaLabelled(0), torch.device("cuda", 1))
-    assert not _same_device(_CudaLabelled(1), torch.device("cuda", 0))
+    assert _same_device(CudaLabelled(0), torch.device("cuda"))  # "cuda": any index
+    assert _same_device(CudaLabelled(0), torch.device("cuda", 0))
+    assert not _same_device(CudaLabelled(0), torch.device("cuda", 1))
+    assert not _same_device(CudaLabelled(1), torch.device("cuda", 0))
 
 
 def test_a_mask_only_partial_reset_of_several_filters_per_env_draws_each_blocks_rows_from_its_generator():
@@ -1876,11 +1861,11 @@ def test_a_generator_on_another_device_is_replaced_by_one_of_the_same_seed_and_b
     from torchpf import BlockGenerators
 
     pf = ParticleFilterTransform(transform_model(), 8, seed=5)
-    pf.generator = _CudaLabelled(0)  # as if the transform had run on a GPU and now reads CPU readings
+    pf.generator = CudaLabelled(0)  # as if the transform had run on a GPU and now reads CPU readings
     gen = pf._generator(torch.device("cpu"))
     assert gen is pf.generator and type(gen) is torch.Generator and gen.device == torch.device("cpu")
     assert gen.initial_seed() == 5
-    pf.generator = BlockGenerators([_CudaLabelled(0), _CudaLabelled(0)], [2, 2])
+    pf.generator = BlockGenerators([CudaLabelled(0), CudaLabelled(0)], [2, 2])
     with pytest.raises(ValueError, match=re.escape("the filter's BlockGenerators are on cuda:0, its readings on "
                                                    "cpu: give it generators on the readings' device")):
         pf._generator(torch.device("cpu"))

@@ -15,6 +15,7 @@ from torchrl.envs import TransformedEnv
 
 from envs.car import CarEnv
 from envs.grid import GridNavEnv
+from tests.labelled_generators import CudaLabelled
 from torchpf import BlockGenerators, FilterState, ParticleFilter, ParticleFilterTransform, resampling, rng
 from torchpf.models import StateSpaceModel
 
@@ -150,18 +151,10 @@ def test_clone_and_seeding_give_independent_generators():
     assert torch.equal(one.get_state(), torch.Generator().manual_seed(5).get_state())
 
 
-class _ElsewhereGenerator(torch.Generator):
-    """A CPU generator that says it lives on a GPU: the device check without one."""
-
-    @property
-    def device(self):
-        return torch.device("cuda", 0)
-
-
 def test_generators_on_two_devices_are_refused_naming_them():
     with pytest.raises(ValueError, match=r"^the generators of BlockGenerators must share one device, "
                                          r"got \['cpu', 'cuda:0'\]$"):
-        BlockGenerators([torch.Generator(), _ElsewhereGenerator()], [1, 1])
+        BlockGenerators([torch.Generator(), CudaLabelled(0)], [1, 1])
     assert BlockGenerators([torch.Generator(), torch.Generator()], [1, 1]).device == torch.device("cpu")
 
 

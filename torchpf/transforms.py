@@ -405,17 +405,16 @@ class _FilterTransform(Transform):
         if reset is None or bool(reset.all()):
             state = flt.init(batch + model.batch_shape, observation=observation, generator=gen)
             return self._write(tensordict_reset, state, model, flt)
-        # Some rows: fresh filters for those only. TorchRL's EnvBase.reset keeps the other rows of the tensordict
-        # it was given when it merges this output in, so their filters go on bit for bit whether or not that
-        # tensordict holds their state (which is therefore not read here).
+        # The rows not reset keep their filters bit for bit through TorchRL's merge (EnvBase.reset), whether or not
+        # the tensordict given holds their state: it is not read here.
         return self._write_fresh_rows(tensordict_reset, _shaped(reset, batch), observation, model, flt, gen)
 
     def _write_fresh_rows(self, td: TensorDictBase, env_mask: Tensor, observation: Tensor, model, flt,
                           generator) -> TensorDictBase:
-        """A partial reset given the ``_reset`` mask alone (TorchRL's ``maybe_reset``): fresh filters are drawn
-        and weighted for the masked envs only, as :meth:`ParticleFilter.reset` draws them, and only their
-        outputs are computed. The other rows are zero placeholders, which TorchRL replaces with those rows'
-        previous values when it merges the reset output back (no copy of the whole state is made here)."""
+        """A partial reset (the ``_reset`` mask of some envs): fresh filters are drawn and weighted for the masked
+        envs only, as :meth:`ParticleFilter.reset` draws them, and only their outputs are computed. The other
+        rows are zero placeholders, which TorchRL replaces with those rows' previous values when it merges the
+        reset output back (no copy of the whole state is made here)."""
         batch, inner = td.batch_size, model.batch_shape
         n_env, per_env = batch.numel(), inner.numel()
         rows = _shaped(env_mask, (n_env,)).nonzero().squeeze(-1)  # [k] env rows

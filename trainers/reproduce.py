@@ -132,9 +132,9 @@ def main(argv: list[str] | None = None) -> Path:
 
     def record(unit=None, result=None) -> None:  # after every unit: an interrupted run leaves its record behind
         if unit is not None:
-            records[unit.name].update({k: result[k] for k in ("status", "error", "wall_s")})
-            records[unit.name]["ran_s"] = (result["wall_s"] if result["status"] == "done" else
-                                           ran_before.get(unit.name) if result["status"] == "reused" else None)
+            rec = records[unit.name]
+            rec.update({k: result[k] for k in ("status", "error", "wall_s")}, ran_s=ran_before.get(unit.name))
+            rec["ran_s"] = ran_s(rec)
         write_json(out / "units.json", {"scale": scale, "command": " ".join([PROG, *argv]),
                                         "units": [*records.values(), *kept],
                                         "invocation": {"how": how, "wall_s": time.perf_counter() - start}})
