@@ -42,13 +42,10 @@ from envs.car import (
     SLOWER,
     STATE_KEYS,
     CarEnv,
-    LocalWallDynamics,
-    PoseFilterModel,
-    RadarFilterModel,
-    RayCastObservation,
     action_index,
     centering_policy,
 )
+from envs.car_models import LocalWallDynamics, PoseFilterModel, RadarFilterModel, RayCastObservation
 from envs.grid import read_state
 from envs.tracks import _STEP_MARGIN, _cfg
 from torchpf.models import wrap_angle

@@ -21,10 +21,10 @@ from envs.car import (
     STATE_KEYS,
     CarEnv,
     CenteringPolicy,
-    LocalWallDynamics,
     centering_policy,
     plot_track,
 )
+from envs.car_models import LocalWallDynamics
 from envs.tracks import Track
 from tests.test_tracks import box_track
 from torchpf import KalmanFilter, KalmanFilterTransform, ParticleFilter

@@ -1,4 +1,4 @@
-"""The car's filters by their numbers: the turn-aware per-radar prediction (envs.car.LocalWallDynamics through
+"""The car's filters by their numbers: the turn-aware per-radar prediction (envs.car_models.LocalWallDynamics through
 RadarFilterModel) against readings computed by hand from straight-wall geometry, and the RMSE of the per-radar
 particle and Kalman filters and of the pose filter against the raw readings, with stated margins on fixed seeds.
 

@@ -46,7 +46,8 @@ from torchrl.envs import Compose, Transform, TransformedEnv
 from torchrl.envs.utils import step_mdp
 
 import configs
-from envs.car import LEFT, RIGHT, CarEnv, LocalWallDynamics, centering_policy
+from envs.car import LEFT, RIGHT, CarEnv, centering_policy
+from envs.car_models import LocalWallDynamics
 from trainers import cli, plots, stats
 from trainers.experiments import Unit, run_units
 from trainers.rundir import RunDir, RunError, read_json, write_json

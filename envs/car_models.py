@@ -1,0 +1,246 @@
+"""The car task's filter models: what ``envs.car.CarEnv.state_space_model`` returns.
+
+Kept apart from the env, as a state-space model is kept apart from the filter that runs it: the env
+simulates, these describe it to a filter, knowing only what the agent knows (the commanded controls,
+the readings, the map and the start area).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from envs.car import CarEnv, action_index
+from envs.tracks import _cfg, constant
+from torchpf import rng
+from torchpf.models import (
+    AdditiveGaussianDynamics,
+    GaussianPrior,
+    LinearGaussianObservation,
+    StateSpaceModel,
+    wrap_angle,
+)
+
+
+def _observation_sigma(fcfg: dict, env: CarEnv) -> float:
+    return math.sqrt(fcfg["sigma_floor"] ** 2 + env.distance_noise ** 2 + (fcfg["px_per_deg"] * env.angle_noise) ** 2)
+
+
+class _CarControl(nn.Module):
+    """Shared control hook: (turn rad, new speed) from the action and the pre-step ``speed``."""
+
+    def _setup_control(self, env: CarEnv) -> None:
+        self.turn, self.speed_step = env.turn, env.speed_step
+        self.min_speed, self.max_speed = env.min_speed, env.max_speed
+        self.register_buffer("_controls", env._controls.cpu().clone(), persistent=False)  # (turn, speed change)
+
+    def car_control(self, tensordict) -> Tensor:
+        action = tensordict.get("action")
+        speed = tensordict.get("speed")                                          # [*B, 1]
+        if action.dtype != torch.int64 or action.shape != speed.shape[:-1]:
+            action = action_index(action, tensordict.batch_dims).reshape(speed.shape[:-1])
+        control = self._controls.index_select(0, action.reshape(-1)).reshape(*speed.shape[:-1], 2)
+        v = (speed + control[..., 1:]).clamp_(self.min_speed, self.max_speed)
+        return torch.cat([control[..., :1], v], -1)
+
+
+class ReadingPrior(nn.Module):
+    """Particles around the first reading, ``N(z, sigma^2)`` (uniform on ``[0, max]`` without one)."""
+
+    def __init__(self, sigma: float, max_length: float):
+        super().__init__()
+        self.sigma, self.max_length = float(sigma), float(max_length)
+        self.state_dim = 1
+
+    def sample(self, shape, generator=None, observation: Tensor | None = None) -> Tensor:
+        if observation is None:
+            return self.max_length * rng.rand((*shape, 1), generator)
+        eps = rng.randn((*shape, 1), generator, device=observation.device, dtype=observation.dtype)
+        return observation.unsqueeze(-2) + self.sigma * eps
+
+    def moments(self, batch_shape, observation: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """The same prior as a Gaussian for the Kalman filter: mean ``[*B, 1]``, covariance ``[*B, 1, 1]``
+        (without a reading, the mean and variance of the uniform)."""
+        if observation is None:
+            mean, var = torch.full((*batch_shape, 1), self.max_length / 2.0), self.max_length ** 2 / 12.0
+        else:
+            mean, var = observation.clone(), self.sigma ** 2
+        return mean, torch.full((*mean.shape, 1), var, dtype=mean.dtype, device=mean.device)
+
+
+class LocalWallDynamics(nn.Module):
+    """Turn-aware prediction of the 5 readings (see the module docstring): particles ``[*B, 5, N, 1]``,
+    or the Kalman filter's means ``[*B, 5, 1]``.
+
+    ``control [*B, 5, 2]`` = (turn rad, speed px) of the step. Noise per radar: ``N(0, process^2 +
+    turn^2)`` with the turn term on turning steps only (``process_sigma``, ``turn_sigma``: ``[5]``).
+
+    With the local walls fixed by the current estimates, each predicted reading is an affine function
+    of the reading before (its hit point slides along the wall): :meth:`jacobian` is its slope, so the
+    per-radar Kalman filter under this prediction is an exact 1-D Kalman filter for that step.
+    """
+
+    def __init__(self, angles: Tensor, max_length: float, process_sigma: float, turn_sigma: float):
+        super().__init__()
+        self.register_buffer("angles", angles.clone())
+        self.max_length = float(max_length)
+        n = angles.numel()
+        if n != 5:
+            raise ValueError(f"the local-wall prediction pairs the 5 radars (-90, -45, 0, 45, 90 deg), got {n} angles")
+        self.register_buffer("process_sigma", torch.as_tensor(process_sigma, dtype=torch.float32).expand(n).clone())
+        self.register_buffer("turn_sigma", torch.as_tensor(turn_sigma, dtype=torch.float32).expand(n).clone())
+        self.state_dim = 1
+        # which rays' hit points span each ray's wall: the right pair (0, 1), the left pair (3, 4); the front
+        # ray (2) always takes the wall facing it
+        self.register_buffer("_wall_from", torch.tensor([0, 0, 0, 3, 3]), persistent=False)
+        self.register_buffer("_wall_to", torch.tensor([1, 1, 1, 4, 4]), persistent=False)
+        self.register_buffer("_pair", torch.tensor([1, 0, 2, 4, 3]), persistent=False)
+        self.register_buffer("_front", torch.tensor([False, False, True, False, False]), persistent=False)
+
+    def mean(self, states: Tensor, control: Tensor) -> Tensor:
+        particles = states.dim() > control.dim()                 # [*B, 5, N, 1], else the KF's [*B, 5, 1]
+        s = self._intersect(states[..., 0] if particles else states, control)[0]
+        return s.unsqueeze(-1) if particles else s
+
+    def jacobian(self, mean: Tensor, control: Tensor) -> Tensor:
+        """``d mean / d state`` at the Kalman filter's means ``[*B, 5, 1]``: ``[*B, 5, 1, 1]``."""
+        return self._intersect(mean, control, slope=True)[1].unsqueeze(-1)
+
+    def covariance(self, control: Tensor) -> Tensor:
+        """Process noise variance ``[*B, 5, 1, 1]`` of the step ``control``."""
+        turning = control[..., 0:1] != constant(0.0, control.dtype, control.device)      # [*B, 5, 1]
+        process = (self.process_sigma * self.process_sigma)[:, None]
+        var = torch.where(turning, process + (self.turn_sigma * self.turn_sigma)[:, None], process)
+        return var.unsqueeze(-1)
+
+    def _intersect(self, d: Tensor, control: Tensor, slope: bool = False) -> tuple[Tensor, Tensor | None]:
+        """Predicted readings ``[*B, 5, N]`` of readings ``d [*B, 5, N]``, and (``slope=True``) their slopes
+        in ``d``."""
+        def k(value):  # Python numbers as tensors: the same arithmetic, fewer ops
+            return constant(value, d.dtype, d.device)
+
+        alpha = self.angles.to(d.dtype)                          # [5]
+        cos_a, sin_a = alpha.cos(), alpha.sin()
+        m = d.sum(-1) / k(float(d.shape[-1]))                    # [*B, 5]: the local map (d.mean(-1))
+        hit = m.unsqueeze(-2) * torch.stack([cos_a, sin_a])      # [*B, 2, 5]: hit points of the means, car frame
+        # wall direction per ray, (x, y) planes: from one hit point of its pair to the other
+        t = hit.index_select(-1, self._wall_to) - hit.index_select(-1, self._wall_from)
+        far = m >= k(self.max_length - 1.0)
+        degenerate = ((t * t).sum(-2) < k(1.0)) | far | far.index_select(-1, self._pair) | self._front
+        # a degenerate pair (and the front ray) takes a wall facing the ray
+        t = torch.where(degenerate.unsqueeze(-2), torch.stack([sin_a.neg(), cos_a]), t).unsqueeze(-1)
+        tx, ty = t.unbind(-3)                                    # [*B, 5, 1] each
+        turn, v = control[..., 0:1], control[..., 1:2]           # [*B, 5, 1]
+        ox, oy = v * turn.cos(), v * turn.sin()                  # new origin (turn, then move)
+        ray = alpha.unsqueeze(-1) + turn
+        rx, ry = ray.cos(), ray.sin()
+        px, py = d * cos_a.unsqueeze(-1), d * sin_a.unsqueeze(-1)
+        den = rx * ty - ry * tx
+        num = (px - ox) * ty - (py - oy) * tx
+        ok = den.abs() > k(1e-3) * (t * t).sum(-3).sqrt()
+        safe_den = torch.where(ok, den, k(1.0))
+        s = torch.where(ok, num / safe_den, k(self.max_length))
+        ds = None
+        if slope:  # beyond the wall's reach (behind the car, or past max_length) the reading is max_length: flat
+            inside = ok & (s >= k(0.0)) & (s <= k(self.max_length))
+            ds = torch.where(inside, (cos_a.unsqueeze(-1) * ty - sin_a.unsqueeze(-1) * tx) / safe_den, k(0.0))
+        s = torch.where(s < k(0.0), k(self.max_length), s)
+        return s.clamp_(0.0, self.max_length), ds
+
+    def sample(self, particles: Tensor, control: Tensor, generator=None) -> Tensor:
+        mean = self.mean(particles, control)
+        sigma = self.covariance(control).to(mean.dtype).sqrt()                # [*B, 5, 1, 1]
+        eps = rng.randn(mean.shape, generator, device=mean.device, dtype=mean.dtype)
+        return mean + sigma * eps
+
+
+class RadarFilterModel(StateSpaceModel, _CarControl):
+    """One filter per radar (model ``batch_shape (5,)``, D = 1): the paper's filter, turn-aware.
+
+    Linear-Gaussian given the local walls (see :class:`LocalWallDynamics`), so
+    ``KalmanFilterTransform()`` runs the matching per-radar Kalman filter: the baseline for the
+    per-radar particle filter.
+    """
+
+    def __init__(self, env: CarEnv):
+        fcfg = _cfg()["filter"]["radar"]
+        sigma = _observation_sigma(fcfg, env)
+        StateSpaceModel.__init__(
+            self,
+            prior=ReadingPrior(sigma, env.max_length),
+            dynamics=LocalWallDynamics(env.radar_angles.cpu(), env.max_length, fcfg["process_sigma"],
+                                       fcfg["turn_sigma"]),
+            observation=LinearGaussianObservation(1, sigma),
+            observation_key="observation", batch_shape=(5,))
+        self._setup_control(env)
+        self.num_particles = int(fcfg["num_particles"])
+
+    def measurement(self, tensordict) -> Tensor:
+        return tensordict.get("observation").unsqueeze(-1)
+
+    def control(self, tensordict) -> Tensor:
+        u = self.car_control(tensordict)                      # [*B, 2]
+        return u.unsqueeze(-2).expand(*u.shape[:-1], 5, 2)
+
+    def output(self, estimate: Tensor) -> Tensor:
+        return estimate.squeeze(-1)
+
+
+class RayCastObservation(nn.Module):
+    """``log p(z | pose)``: the 5 readings against rays cast from each particle on the known map,
+    each ``(1 - w) N(z; ray, sigma^2) + w U(0, max_length)``."""
+
+    def __init__(self, env: CarEnv, sigma: float, outlier_weight: float):
+        super().__init__()
+        self.track, self.angles, self.max_length = env.track, env.radar_angles, env.max_length
+        self.sigma, self.outlier = float(sigma), float(outlier_weight)
+        if not 0.0 <= self.outlier < 1.0:
+            raise ValueError(f"outlier_weight must be in [0, 1), got {outlier_weight!r}")
+        self.obs_dim = 5
+
+    def predict(self, particles: Tensor) -> Tensor:
+        a = particles[..., 2:3] + self.angles.to(particles.device, particles.dtype)
+        return self.track.cast(particles[..., 0:1], particles[..., 1:2], a, self.max_length)
+
+    def log_likelihood(self, observation: Tensor, particles: Tensor) -> Tensor:
+        r = (observation.unsqueeze(-2) - self.predict(particles)) / self.sigma
+        log_g = -0.5 * r.square() - math.log(self.sigma * math.sqrt(2 * math.pi)) + math.log1p(-self.outlier)
+        if self.outlier > 0:
+            log_g = torch.logaddexp(log_g, torch.full_like(log_g, math.log(self.outlier / self.max_length)))
+        return log_g.sum(-1)
+
+
+class PoseFilterModel(StateSpaceModel, _CarControl):
+    """Monte Carlo localisation over (x, y, heading rad) on the known map (D = 3)."""
+
+    def __init__(self, env: CarEnv):
+        fcfg = _cfg()["filter"]["pose"]
+        mean = [env.start[0], env.start[1], math.radians(env.start_heading)]
+        prior = GaussianPrior(mean, [fcfg["prior_sigma_xy"], fcfg["prior_sigma_xy"],
+                                     math.radians(fcfg["prior_sigma_heading"])])
+        dynamics = AdditiveGaussianDynamics(self._move, 3, [fcfg["process_sigma_xy"], fcfg["process_sigma_xy"],
+                                                            math.radians(fcfg["process_sigma_heading"])])
+        observation = RayCastObservation(env, _observation_sigma(fcfg, env), fcfg["outlier_weight"])
+        StateSpaceModel.__init__(self, prior, dynamics, observation, observation_key="observation")
+        self._setup_control(env)
+        self.num_particles = int(fcfg["num_particles"])
+
+    @staticmethod
+    def _move(p: Tensor, u: Tensor) -> Tensor:
+        turn, v = u[..., None, 0], u[..., None, 1]
+        h = wrap_angle(p[..., 2] + turn)
+        return torch.stack([p[..., 0] + v * h.cos(), p[..., 1] - v * h.sin(), h], -1)
+
+    def estimate(self, particles: Tensor, weights: Tensor) -> Tensor:
+        xy = (weights.unsqueeze(-1) * particles[..., :2]).sum(-2)
+        h = torch.atan2((weights * particles[..., 2].sin()).sum(-1), (weights * particles[..., 2].cos()).sum(-1))
+        return torch.cat([xy, h.unsqueeze(-1)], -1)
+
+    def control(self, tensordict) -> Tensor:
+        return self.car_control(tensordict)
+
+    def output(self, estimate: Tensor) -> Tensor:
+        return self.observation.predict(estimate.unsqueeze(-2)).squeeze(-2)
+
