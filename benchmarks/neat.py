@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import json
 import os
 import resource
@@ -41,6 +42,7 @@ import torch
 from torchrl.envs.utils import step_mdp
 
 import configs
+from envs.car_arms import car_env
 from trainers import neat_batch as nb
 from trainers.neat_state import load_config
 
@@ -50,10 +52,15 @@ SEEDS_TARGET = 3.0  # ten seeds side by side in at most this many times the wall
 PAPER_TARGETS = {"radar": 6.0, "pose": 20.0}  # seconds of evolution of the paper run, per filter model
 
 
+def arm_env(arm, noise, max_steps):
+    """The evaluator's factory of ``arm``'s env at ``noise`` (deg, px), for any batch of cars."""
+    return functools.partial(car_env, arm, angle_noise=noise[0], distance_noise=noise[1], max_steps=max_steps)
+
+
 def baseline_generation(genomes, config, filter_name, noise, max_steps, seed) -> tuple[float, torch.Tensor]:
     """neat-python's way: one genome at a time, ``activate`` per step, a batch-1 env."""
     scale = configs.load("car")["radar"]["input_scale"]
-    env = nb.make_env(1, filter_name, "default", noise[0], noise[1], max_steps, "radar", "cpu")
+    env = car_env(filter_name, 1, angle_noise=noise[0], distance_noise=noise[1], max_steps=max_steps)
     returns = torch.zeros(len(genomes), dtype=torch.float64)
     lengths = torch.zeros(len(genomes), dtype=torch.long)
     start = time.perf_counter()
@@ -76,7 +83,7 @@ def baseline_generation(genomes, config, filter_name, noise, max_steps, seed) ->
 
 def step_seconds(batch, filter_name, noise, max_steps, steps=100) -> float:
     """Seconds per ``env.step`` + ``step_mdp`` of a batch-``batch`` env (random actions)."""
-    env = nb.make_env(batch, filter_name, "default", noise[0], noise[1], max_steps, "radar", "cpu")
+    env = car_env(filter_name, batch, angle_noise=noise[0], distance_noise=noise[1], max_steps=max_steps)
     nb.seed_env(env, 0)
     td = env.reset()
     start = time.perf_counter()
@@ -88,7 +95,7 @@ def step_seconds(batch, filter_name, noise, max_steps, steps=100) -> float:
 
 def batched_generation(genomes, config, filter_name, noise, episodes, max_steps, seed, dtype=torch.float64):
     scale = configs.load("car")["radar"]["input_scale"]
-    evaluator = nb.Evaluator(filter_name, "default", noise[0], noise[1], episodes, max_steps, scale, dtype=dtype)
+    evaluator = nb.Evaluator(arm_env(filter_name, noise, max_steps), episodes, max_steps, scale, dtype=dtype)
     evaluator.env(len(genomes) * episodes)  # build the env outside the timing (done once per run)
     start = time.perf_counter()
     [(returns, _)] = evaluator.returns([[g for _, g in genomes]], config, [seed])
@@ -101,7 +108,7 @@ def evolved_population(pop_size, generations, filter_name, noise, max_steps, see
     torch.manual_seed(seed)
     population = neat.Population(config, seed=seed)
     scale = configs.load("car")["radar"]["input_scale"]
-    evaluator = nb.Evaluator(filter_name, "default", noise[0], noise[1], 1, max_steps, scale)
+    evaluator = nb.Evaluator(arm_env(filter_name, noise, max_steps), 1, max_steps, scale)
 
     def fitness(genomes, config):
         [(returns, _)] = evaluator.returns([[g for _, g in genomes]], config, [int(torch.randint(2**31 - 1, ()))])

@@ -50,13 +50,31 @@ radar:
 noise:
   angle_noise: 0.0             # deg, sigma_theta on each ray's direction (paper sweeps 0-20)
   distance_noise: 0.0          # px, sigma_d on each reading (paper sweeps 0-50)
+# The car differs from any filter's model (all 0 by default: the paper's exact, deterministic car; with every
+# knob at 0 nothing new is drawn and every trajectory is bit for bit the paper setting's).
+actuation:
+  heading_noise: 0.0           # deg, sigma: after the commanded turn the heading gets N(0, sigma^2) per car per step
+  speed_noise: 0.0             # px, sigma: the car moves max(0, speed + N(0, sigma^2)) px this step (a slip); the
+                               #   speed state (pose, speed keys) stays the commanded one
+random_start:
+  start_spread: 0.0            # px, sigma of the start's x and of its y about the nominal start, drawn at every reset
+  start_heading_spread: 0.0    # deg, sigma of the start heading about the nominal start heading
+  candidates: 16               # draws per car and reset: the first whose footprint is clear of the border is
+                               #   used, the nominal start when none is
+filter_map:                    # the map a map-based filter is given (env.filter_track), which may differ from the env's
+  shift: [0, 0]                # (dx, dy) whole px: the filter's border raster is the env's moved by this
+  blur: 0.0                    # px, sigma of a Gaussian blur of the border occupancy, re-thresholded at 0.5
 reward:
   checkpoint_bonus: 100.0      # per checkpoint passed (on top of the px of progress along the centre line)
 filter:
   radar:                       # the paper's filter: one PF per radar, state = the reading (px)
     num_particles: 30
-    # px, per radar (-90, -45, 0, 45, 90), added to the turn-aware local-wall prediction: about the
-    # prediction's own RMSE from true readings on the default track (side rays ~2 px, diagonals ~40)
+    # px, per radar (-90, -45, 0, 45, 90), added to the turn-aware local-wall prediction. The prediction's
+    # own one-step RMSE from true readings (the centering driver on the default track, 32 cars x 300 steps)
+    # is [1.9, 40, 3.1, 26, 1.8] px on straight steps and [1.9, 64, 64, 32, 1.5] on turning ones; in the
+    # loop the local walls come from noisy estimates, and these larger side and front values measured
+    # lower errors at 10 deg / 25 px and 20 deg / 50 px than the one-step figures (side rays 12.6 against
+    # 14.8 px and 25.6 against 31 px)
     process_sigma: [4.0, 40.0, 10.0, 25.0, 4.0]
     turn_sigma: [4.0, 40.0, 60.0, 25.0, 4.0]     # px, extra (in quadrature) on a turning step
     sigma_floor: 2.0           # px, observation sigma = sqrt(floor^2 + sigma_d^2 + (px_per_deg sigma_theta)^2)

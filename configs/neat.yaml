@@ -19,9 +19,19 @@ retest_angle_noise: 30.0     # deg
 retest_distance_noise: 75.0  # px
 retest_episodes: 20
 # the sweep (trainers.experiments.neat_sweep, and the reproduction's neat stage): every arm at every
-# (angle deg, distance px) noise level over the paper's range (angle 0-20 deg, distance 0-50 px), each
-# arm's seeds side by side
+# (angle deg, distance px) noise level over the paper's range (angle 0-20 deg, distance 0-50 px), on every
+# car setting and track, each arm's seeds side by side
 sweep:
   noise_levels: [[0, 0], [10, 25], [20, 50]]
-  filters: [none, pf, pose]  # pf: the filter of pf_model (one per radar); pose: Monte Carlo localisation
+  # none: raw readings; oracle: the true ones (the upper bound); dead-reckoning: the pose filter without its
+  # measurement update (the trivial estimator with its knowledge); pf: one particle filter per radar (the
+  # paper's); pose: Monte Carlo localisation on the map
+  filters: [none, oracle, dead-reckoning, pf, pose]
+  # deterministic: the paper's car, which follows the filters' model exactly (dead reckoning is exact on it);
+  # actuation: a car that differs from it (flags of the trainer): per-step heading and speed noise and a
+  # random start, none of which any filter sees
+  cars:
+    deterministic: {}
+    actuation: {--heading-noise: 1.0, --speed-noise: 1.0, --start-spread: 10.0, --start-heading-spread: 3.0}
+  tracks: [default]
   seeds: [0, 1, 2]

@@ -1,18 +1,19 @@
 # The reproduction's scales (python -m trainers.reproduce --scale NAME). Per stage: `seeds` (how many,
 # from --seed; null: the trainer's own compare or sweep grid), `filters` (null: the grid's), for NEAT
-# `levels` ([angle deg, distance px] pairs; null: the grid's), and `flags`
+# `levels` ([angle deg, distance px] pairs), `cars` (car settings: a name and its trainer flags) and
+# `tracks` (null: the grid's, configs/neat.yaml's sweep), and `flags`
 # passed to every unit of the stage (flag: value; a list is several words, an empty list a bare switch).
 # `paper` runs every trainer at its own config's defaults, with enough seeds to decide: the grids' arms
 # and levels, NEAT's three arms side by side per level.
 stages: [qtable, sweep, neat, dqn]
 scales:
   paper:
-    description: the paper's scale, with 10 seeds per Q-learning arm, 5 per sweep point, 20 per NEAT arm and level
-      and 5 per DQN arm (hours on 2 CPU cores)
+    description: the paper's scale, with 10 seeds per Q-learning arm, 5 per sweep point, 20 per NEAT arm, noise
+      level, car setting and track, and 20 per DQN arm (enough to count runs that learned; days on 2 CPU cores)
     qtable: {seeds: 10}
     sweep: {seeds: 5}
     neat: {seeds: 20}
-    dqn: {seeds: 5}
+    dqn: {seeds: 20}
   medium:
     description: the paper's Q-learning with 3 seeds, the sweep without the particle filter (it matched the
       Kalman filter at 10x the cost), NEAT as in the paper, a short DQN
@@ -55,7 +56,9 @@ scales:
               --checkpoint-every: 100}
     neat:
       seeds: 1
-      levels: [[0, 0], [20, 50]]
+      levels: [[20, 50]]
+      filters: [none, dead-reckoning, pf, pose]
+      cars: {deterministic: {}, actuation: {--heading-noise: 1.0, --start-spread: 10.0}}
       flags: {--generations: 2, --pop-size: 6, --episodes-per-genome: 1, --max-steps: 25, --retest-episodes: 2}
     dqn:
       seeds: 1

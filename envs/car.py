@@ -9,19 +9,50 @@ square lies on a border pixel, and reads 5 radars at -90, -45, 0, 45, 90 deg (ma
 angle noise ``angle_noise`` (deg, on each ray's direction) and distance noise ``distance_noise``
 (px, on each reading; readings are not clipped). Episodes end after ``max_steps`` (``truncated``).
 
+The car and a filter's model of it: with the paper's settings the car is deterministic (fixed start, exact
+actuation), so a filter that predicts with these kinematics from the known start is a perfect model of it. Six
+knobs (``configs/car.yaml``: ``actuation``, ``random_start``, ``filter_map``; all 0 by default, and at 0 they
+add no random draw and no op, so every trajectory stays bit for bit the paper setting's) make the car differ:
+
+* ``heading_noise`` (deg): after the commanded turn the heading gets ``N(0, heading_noise^2)`` per car per step;
+  it accumulates in the true pose.
+* ``speed_noise`` (px): the car moves ``max(0, speed + N(0, speed_noise^2))`` px this step, a slip; the speed
+  state stays the commanded one.
+* ``start_spread`` (px, x and y) / ``start_heading_spread`` (deg): at every reset each car starts at the nominal
+  start (``env.start``, ``env.start_heading``) plus Gaussian noise of these sigmas. ``random_start.candidates``
+  draws per car are made at once and each car takes its first draw whose footprint (centre and corners) is clear
+  of the border, or the nominal start when none is (so a large spread is slightly narrower than stated near
+  walls). A filter's prior should have these widths (``env.start_spread``, ``env.start_heading_spread``).
+* ``filter_map_shift`` ((dx, dy) whole px) / ``filter_map_blur`` (px): ``env.filter_track``, the map a map-based
+  filter should use, is then the env's border moved and/or blurred (``env.track`` itself when both are 0).
+
+Per step the draws from ``env.generator`` come in this order: heading noise, speed noise, ray-angle noise,
+distance noise; at a reset: the start draws, then the readings' noise.
+
 Keys: ``observation`` ``[*B, 5]`` the noisy readings (what the net sees), ``true_radar`` ``[*B, 5]``,
-``pose`` ``[*B, 4]`` = (x, y, heading deg, speed) (evaluation only), ``speed`` ``[*B, 1]`` (odometry
-the filters may use), ``progress`` ``[*B, 1]`` px along the centre line since the start (laps
+``pose`` ``[*B, 4]`` = (x, y, heading deg, speed) (evaluation only; the speed column is the commanded
+speed), ``speed`` ``[*B, 1]`` the commanded speed (the start speed plus the commanded changes, clamped
+to [min, max]: odometry the filters may use, the agent's own knowledge, never the true displacement
+under ``speed_noise``), ``progress`` ``[*B, 1]`` px along the centre line since the start (laps
 included, negative when driving backwards), ``best_progress`` ``[*B, 1]`` the furthest progress so
-far, ``checkpoints`` ``[*B, 1]`` passed, ``laps`` ``[*B, 1]``, ``distance`` ``[*B, 1]`` px travelled,
-``episode_steps`` ``[*B, 1]``. Reward = progress gained this step + ``checkpoint_bonus`` per new
+far, ``checkpoints`` ``[*B, 1]`` passed, ``laps`` ``[*B, 1]``, ``distance`` ``[*B, 1]`` px actually
+travelled (the sum of the speeds unless ``speed_noise`` slips them), ``episode_steps`` ``[*B, 1]``.
+With a random start (``start_spread`` or ``start_heading_spread`` > 0) there is one more key,
+``start_arc`` ``[*B, 1]``: the arc (px along the centre line, in ``[0, lap)``) of each car's own start,
+from which its progress is measured, so progress, laps and checkpoints start at 0 for every car and the
+first step pays only the progress that step made (measured from the nominal start, a car drawn a few px
+ahead or behind would be paid or charged its offset). Checkpoints fall at the same progress for every
+car, that of a lap from the nominal start: a car is not paid for a lucky start.
+
+Reward = progress gained this step + ``checkpoint_bonus`` per new
 checkpoint, so the episode return is the NEAT fitness of the paper's car task (it grows with laps
 and speed and does not saturate). A checkpoint counts once, the first time the car's furthest
 progress passes it.
 
 State: the env is stateless in TorchRL's sense (as its pendulum tutorial). The episode state is
-``pose``, ``progress``, ``best_progress``, ``distance``, ``checkpoints`` and ``episode_steps``,
-registered in both the observation and the state spec; ``step(td)`` continues from the state in
+``pose``, ``progress``, ``best_progress``, ``distance``, ``checkpoints`` and ``episode_steps``
+(``STATE_KEYS``, and ``start_arc`` with a random start), registered in both the
+observation and the state spec; ``step(td)`` continues from the state in
 ``td``, so a rollout, a collector and a checkpoint of the last tensordict all carry it. The env
 object holds only the track and its noise generator ``env.generator`` (seeded by ``seed=`` or
 :meth:`set_seed`; without either, by one draw of torch's global RNG). A
@@ -32,19 +63,25 @@ turn left (counter-clockwise on screen); ``pose`` holds degrees wrapped to [-180
 
 Actions: ``Categorical(4)`` indices ``[*B]`` or ``[*B, 1]``, or one-hot ``[*B, 4]`` (the argmax is used).
 
-Filters (``env.state_space_model(kind=...)``, used by ``torchpf.ParticleFilterTransform``):
+Filters (``env.state_space_model(kind=...)``, used by ``torchpf.ParticleFilterTransform``; the models are in
+:mod:`envs.car_models`, and :mod:`envs.car_arms` builds each arm's env with its controls):
 
 * ``"radar"`` (the paper's): 5 independent filters per car (model ``batch_shape (5,)``, state = one
   reading, 30 particles each). The prediction is turn-aware: each filter's particles are hit points
   on a local wall whose direction comes from the current estimates of the neighbouring ray on the
-  same side (-90 with -45, 45 with 90; the front ray assumes a wall facing it); the car's known
+  same side (-90 with -45, 45 with 90; the front ray assumes a wall facing it); the car's commanded
   motion (turn, then ``speed`` px) is dead-reckoned and the new ray is intersected with that wall.
-  Process noise is larger on turning steps. It needs no map and no pose.
-* ``"pose"`` (beyond the paper): Monte Carlo localisation. Particles over (x, y, heading) start at
-  the known start pose, move by the known controls, and are weighted by comparing the 5 readings
-  with rays cast from each particle on the known map (Gaussian plus a uniform outlier component).
-  The net then gets the 5 rays cast from the estimated pose. The car's motion is deterministic, so
-  this filter's prediction is nearly exact: it can remove most of the noise.
+  Process noise is larger on turning steps. It draws from the optimal proposal, so exact readings
+  pass through. It needs no map and no pose.
+* ``"pose"`` (beyond the paper): Monte Carlo localisation. Particles over (x, y, heading) start around
+  the nominal start (the prior's width covers the start spread), move by the commanded controls, and
+  are weighted by comparing the 5 readings with rays cast from each particle on the filter's map
+  (Gaussian plus a uniform outlier component). The net then gets the 5 rays cast from the estimated
+  pose.
+* ``"dead-reckoning"``: the pose filter without its measurement update, one pose integrated from the
+  nominal start with the commanded controls. With the knobs above at 0 the car follows this model
+  exactly, so dead reckoning returns the true rays: a pose filter's gain there is dead reckoning's,
+  and filtering shows only against it, on a car with actuation noise or a random start.
 
 Example::
 
@@ -71,6 +108,7 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -89,6 +127,7 @@ from torchpf.models import (
 NUM_ACTIONS = 4
 LEFT, RIGHT, SLOWER, FASTER = range(NUM_ACTIONS)
 STATE_KEYS = ("pose", "progress", "best_progress", "distance", "checkpoints", "episode_steps")
+START_ARC_KEY = "start_arc"  # one more state key with a random start: each car's arc at its start (px)
 
 
 def _cfg() -> dict:
@@ -103,6 +142,21 @@ def _nonneg(name: str, value) -> float:
     if not math.isfinite(v) or v < 0:
         raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
     return v
+
+
+def _shift(name: str, value) -> tuple[int, int]:
+    """A ``(dx, dy)`` pair of whole px (ints, or floats with integer values)."""
+    try:
+        if isinstance(value, (str, bytes)):
+            raise TypeError
+        parts = [float(v) for v in value]
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a (dx, dy) pair of whole px, got {value!r}") from None
+    if len(parts) != 2:
+        raise ValueError(f"{name} must be a (dx, dy) pair of whole px (2 values), got {len(parts)}: {value!r}")
+    if not all(math.isfinite(p) and p == math.floor(p) for p in parts):
+        raise ValueError(f"{name} must hold two finite whole numbers of px, got {value!r}")
+    return int(parts[0]), int(parts[1])
 
 
 def resolve_track(track, start=None, start_heading=None) -> Track:
@@ -157,6 +211,15 @@ class CarEnv(EnvBase):
         max_speed, max_steps: default from ``configs/car.yaml``.
         device: where the tensors live.
         seed: seed of ``env.generator`` (``None``: one draw of torch's global RNG).
+        heading_noise: deg, sigma of the heading's per-step noise after the commanded turn.
+        speed_noise: px, sigma of the per-step slip of the distance moved (the commanded speed is kept).
+        start_spread: px, sigma of each reset's start x and y about the nominal start.
+        start_heading_spread: deg, sigma of each reset's start heading about the nominal one.
+        filter_map_shift: (dx, dy) whole px, the shift of :attr:`filter_track`'s border from the env's.
+        filter_map_blur: px, sigma of the Gaussian blur of :attr:`filter_track`'s border.
+
+    The last six (the car's deviations from any filter's model, module docstring) default to
+    ``configs/car.yaml`` (``actuation``, ``random_start``, ``filter_map``), all 0 there.
     """
 
     batch_locked = True
@@ -164,7 +227,9 @@ class CarEnv(EnvBase):
     def __init__(self, batch_size: Sequence[int] | int = (), track="default", start=None, start_heading=None,
                  angle_noise: float | None = None, distance_noise: float | None = None,
                  max_speed: float | None = None, max_steps: int | None = None, device=None,
-                 seed: int | None = None):
+                 seed: int | None = None, heading_noise: float | None = None, speed_noise: float | None = None,
+                 start_spread: float | None = None, start_heading_spread: float | None = None,
+                 filter_map_shift: Sequence[int] | None = None, filter_map_blur: float | None = None):
         cfg = _cfg()
         bs = as_batch_size(batch_size)
         super().__init__(batch_size=bs, device=device)
@@ -219,10 +284,84 @@ class CarEnv(EnvBase):
                              f"{self.start_heading} deg overlaps the border of track {self.track.name!r}")
         arc0 = self.track.arc_at(x0, y0)
         self._start_arc = float(arc0) if torch.isfinite(arc0).all() else 0.0
+        self._mismatch(cfg, heading_noise, speed_noise, start_spread, start_heading_spread, filter_map_shift,
+                       filter_map_blur)
 
         self.generator = torch.Generator(device=dev)
         self._set_seed(seed)
         self._make_specs()
+
+    def _mismatch(self, cfg: dict, heading_noise, speed_noise, start_spread, start_heading_spread,
+                  filter_map_shift, filter_map_blur) -> None:
+        """The knobs by which the car differs from any filter's model (module docstring), checked."""
+        act, start, fmap = cfg["actuation"], cfg["random_start"], cfg["filter_map"]
+
+        def knob(name, value, default):
+            return _nonneg(name, default if value is None else value)
+
+        self.heading_noise = knob("heading_noise", heading_noise, act["heading_noise"])
+        self.speed_noise = knob("speed_noise", speed_noise, act["speed_noise"])
+        self.start_spread = knob("start_spread", start_spread, start["start_spread"])
+        self.start_heading_spread = knob("start_heading_spread", start_heading_spread, start["start_heading_spread"])
+        self.filter_map_shift = _shift("filter_map_shift", fmap["shift"] if filter_map_shift is None
+                                       else filter_map_shift)
+        self.filter_map_blur = knob("filter_map_blur", filter_map_blur, fmap["blur"])
+        dev = self._dev
+        self._random_start = self.start_spread > 0 or self.start_heading_spread > 0
+        self._episode_keys = STATE_KEYS + (START_ARC_KEY,) if self._random_start else STATE_KEYS
+        if self._random_start:
+            candidates = start["candidates"]
+            if isinstance(candidates, bool) or not isinstance(candidates, int) or candidates <= 0:
+                raise ValueError(f"random_start.candidates in configs/car.yaml must be a positive int, "
+                                 f"got {candidates!r}")
+            self._start_candidates = candidates
+            # the nominal start (x, y, heading rad wrapped to [-pi, pi)) and which of its columns are drawn
+            heading = math.radians((self.start_heading + 180.0) % 360.0 - 180.0)
+            self._start_pose = torch.tensor([self.start[0], self.start[1], heading], dtype=torch.float32, device=dev)
+            cols, scale = [], []
+            if self.start_spread > 0:
+                cols, scale = [0, 1], [self.start_spread] * 2
+            if self.start_heading_spread > 0:
+                cols, scale = cols + [2], scale + [math.radians(self.start_heading_spread)]
+            self._start_columns = torch.tensor(cols, device=dev)
+            self._start_scale = torch.tensor(scale, dtype=torch.float32, device=dev)
+        dx, dy = self.filter_map_shift
+        if dx or dy:  # the start must stay on the shifted map's road (a cheap check here; the map is built lazily)
+            sx, sy = int(self.start[0]) - dx, int(self.start[1]) - dy
+            inside = 0 <= sx < self.track.width and 0 <= sy < self.track.height
+            if not inside or bool(self.track.border[sy, sx]):
+                raise ValueError(f"filter_map_shift {filter_map_shift!r} moves the filter map's border onto the start "
+                                 f"{self.start}: the start must stay on the road of the filter's map")
+        self._filter_track = self.track if (dx, dy) == (0, 0) and self.filter_map_blur == 0 else None
+
+    @property
+    def filter_track(self) -> Track:
+        """The :class:`Track` a map-based filter should use: :attr:`track` itself unless ``filter_map_shift`` or
+        ``filter_map_blur`` is set; then the env track's border raster moved by ``(dx, dy)`` px (pixels moved in
+        from off the map are border) and/or blurred (a Gaussian blur of the 0/1 occupancy with sigma
+        ``filter_map_blur`` px, off the map counting as border, re-thresholded at 0.5: corners round off, thin
+        walls move or vanish), with the same start, start heading, centre line and checkpoint spacing. Built on
+        first use, then kept; on the env's device."""
+        if self._filter_track is None:
+            self._filter_track = self._build_filter_track()
+        return self._filter_track
+
+    def _build_filter_track(self) -> Track:
+        from scipy import ndimage
+
+        track, (dx, dy), blur = self.track, self.filter_map_shift, self.filter_map_blur
+        border = track.border.cpu().numpy()
+        if dx or dy:
+            h, w = border.shape
+            moved = np.ones_like(border)
+            moved[max(dy, 0): h + min(dy, 0), max(dx, 0): w + min(dx, 0)] = \
+                border[max(-dy, 0): h + min(-dy, 0), max(-dx, 0): w + min(-dx, 0)]
+            border = moved
+        if blur > 0:
+            border = ndimage.gaussian_filter(border.astype(np.float32), blur, mode="constant", cval=1.0) > 0.5
+        name = f"{track.name}, filter map shifted ({dx}, {dy}) px, blurred {blur:g} px"
+        return Track(border, track.centerline.cpu().numpy(), track.start, track.start_heading, name=name,
+                     checkpoint_spacing=track.checkpoint_spacing).to(self._dev)
 
     # -- specs -----------------------------------------------------------------------------------
     def _make_specs(self) -> None:
@@ -240,7 +379,10 @@ class CarEnv(EnvBase):
             laps=Unbounded((*b, 1), dtype=torch.int64, device=dev),
             episode_steps=Bounded(0, self.max_steps, (*b, 1), dtype=torch.int64, device=dev),
             shape=b, device=dev)
-        self.state_spec = Composite({k: self.observation_spec[k].clone() for k in STATE_KEYS}, shape=b, device=dev)
+        if self._random_start:
+            self.observation_spec[START_ARC_KEY] = Unbounded((*b, 1), dtype=f32, device=dev)
+        self.state_spec = Composite({k: self.observation_spec[k].clone() for k in self._episode_keys}, shape=b,
+                                    device=dev)
         self.action_spec = Categorical(NUM_ACTIONS, shape=b, dtype=torch.int64, device=dev)
         self.reward_spec = Unbounded((*b, 1), dtype=f32, device=dev)
         self.full_done_spec = Composite(
@@ -283,17 +425,40 @@ class CarEnv(EnvBase):
         return noisy, true
 
     def _output(self, pose: Tensor, speed: Tensor, lengths: Tensor, progress: Tensor, best: Tensor,
-                distance: Tensor, checkpoints: Tensor, steps: Tensor) -> TensorDict:
+                distance: Tensor, checkpoints: Tensor, steps: Tensor, start_arc: Tensor | None = None) -> TensorDict:
         """The observation tensordict: ``pose [*B, 4]`` (heading in deg), the cast of :meth:`_ray_angles` and
-        ``speed`` and the counters (``[*B, 1]``)."""
+        ``speed`` and the counters (``[*B, 1]``); with a random start also ``start_arc [*B, 1]``."""
         observation, true = self._readings(lengths)
         laps = torch.div(progress, constant(self.track.length, progress.dtype, progress.device),
                          rounding_mode="floor").long()
-        return TensorDict({
+        out = {
             "observation": observation, "true_radar": true, "pose": pose, "speed": speed,
             "progress": progress, "best_progress": best, "distance": distance, "checkpoints": checkpoints,
             "laps": laps, "episode_steps": steps,
-        }, batch_size=self.batch_size, device=self.device)
+        }
+        if start_arc is not None:
+            out[START_ARC_KEY] = start_arc
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _random_start_poses(self, shape: torch.Size) -> Tensor:
+        """Start poses ``[*B, 3]`` (x, y px, heading rad): the nominal start plus Gaussian noise (x and y
+        ``start_spread`` px, heading ``start_heading_spread`` deg), only the columns whose spread is > 0 drawn.
+        ``random_start.candidates`` draws per car at once; each car takes its first draw whose footprint (centre
+        and four corners) is clear of the border, or the nominal start when none is."""
+        k, dev = self._start_candidates, self._dev
+        noise = rng.randn((*shape, k, self._start_columns.numel()), self.generator, device=dev)
+        offsets = noise.new_zeros((*shape, k, 3)).index_copy_(-1, self._start_columns, noise.mul_(self._start_scale))
+        cand = self._start_pose + offsets                                        # [*B, K, 3]
+        if self.start_heading_spread > 0:
+            pi = constant(math.pi, cand.dtype, dev)
+            cand[..., 2] = torch.remainder(cand[..., 2] + pi, 2.0 * pi) - pi
+        x, y, h = cand.unbind(-1)
+        a = h.unsqueeze(-1) + self._footprint_angles
+        blocked = self.track.is_border(x.unsqueeze(-1) + self._footprint_radius * a.cos(),
+                                       y.unsqueeze(-1) - self._footprint_radius * a.sin()).any(-1)   # [*B, K]
+        first = (~blocked).to(torch.uint8).argmax(-1)                            # the first free draw (0: none)
+        pose = cand.gather(-2, first[..., None, None].expand(*shape, 1, 3)).squeeze(-2)
+        return torch.where(blocked.all(-1, keepdim=True), self._start_pose, pose)
 
     # -- EnvBase hooks ---------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -304,23 +469,33 @@ class CarEnv(EnvBase):
         def full(value, dtype=torch.float32):
             return torch.full((*shape, 1), value, dtype=dtype, device=dev)
 
-        heading = math.radians((self.start_heading + 180.0) % 360.0 - 180.0)
-        pose = torch.tensor([self.start[0], self.start[1], 0.0, self.start_speed], dtype=torch.float32, device=dev)
-        pose[2] = torch.rad2deg(torch.tensor(heading, dtype=torch.float32))
-        pose = pose.expand(*shape, 4).clone()
-        x, y = pose[..., 0], pose[..., 1]
+        start_arc = None
+        if self._random_start:  # each car from its own start; progress is measured from its arc there
+            x, y, h = self._random_start_poses(shape).unbind(-1)
+            pose = torch.stack([x, y, torch.rad2deg(h), torch.full_like(x, self.start_speed)], -1)
+            arc = self.track.arc_at(x, y)  # a centre off the progress field (NaN) counts from the nominal arc
+            start_arc = torch.where(torch.isfinite(arc), arc, torch.full_like(arc, self._start_arc)).unsqueeze(-1)
+        else:
+            h = math.radians((self.start_heading + 180.0) % 360.0 - 180.0)
+            pose = torch.tensor([self.start[0], self.start[1], 0.0, self.start_speed], dtype=torch.float32,
+                                device=dev)
+            pose[2] = torch.rad2deg(torch.tensor(h, dtype=torch.float32))
+            pose = pose.expand(*shape, 4).clone()
+            x, y = pose[..., 0], pose[..., 1]
+            h = torch.full_like(x, h)
         speed = pose[..., 3:].clone()
-        lengths = self.track.cast(x.unsqueeze(-1), y.unsqueeze(-1), self._ray_angles(torch.full_like(x, heading)),
-                                  self.max_length)
+        lengths = self.track.cast(x.unsqueeze(-1), y.unsqueeze(-1), self._ray_angles(h), self.max_length)
         zero = full(0.0)
         out = self._output(pose, speed, lengths, zero, zero.clone(), zero.clone(), full(0, torch.int64),
-                           full(0, torch.int64))
+                           full(0, torch.int64), start_arc)
         false = full(False, torch.bool)
         out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        pose, progress, best, distance, checkpoints, steps = read_state(self, tensordict, STATE_KEYS)
+        state = read_state(self, tensordict, self._episode_keys)
+        pose, progress, best, distance, checkpoints, steps = state[:6]
+        start_arc = state[6] if self._random_start else None
         shape = self.batch_size
         action = tensordict.get("action")
         if action.dtype != torch.int64 or action.shape != shape:
@@ -336,20 +511,28 @@ class CarEnv(EnvBase):
         def k(value, like=heading_speed):  # Python numbers as tensors: the same arithmetic, fewer ops
             return constant(value, like.dtype, like.device)
 
-        h = torch.remainder(heading_speed[..., 0] + k(math.pi), k(2.0 * math.pi)) - k(math.pi)  # wrap_angle
-        v = heading_speed[..., 1:].clamp_(self.min_speed, self.max_speed)          # [*B, 1]
+        h = heading_speed[..., 0]
+        if self.heading_noise > 0:  # the car turns a little more or less than commanded
+            h = h + rng.randn(shape, self.generator, device=h.device).mul_(k(math.radians(self.heading_noise)))
+        h = torch.remainder(h + k(math.pi), k(2.0 * math.pi)) - k(math.pi)  # wrap_angle
+        v = heading_speed[..., 1:].clamp_(self.min_speed, self.max_speed)          # [*B, 1], the commanded speed
+        move = v                                                                   # the px actually moved
+        if self.speed_noise > 0:  # a slip: the distance moved is not the speed commanded
+            move = (v + rng.randn(v.shape, self.generator, device=v.device).mul_(k(self.speed_noise))).clamp_min_(0.0)
         # cos and -sin of the heading (column 0) and of the four corners' directions, as (x, y) planes
         a = h.unsqueeze(-1) + self._footprint_angles
         trig = torch.stack([a.cos(), a.sin().neg_()])                           # [2, *B, 5]
-        centre = pose[..., :2].movedim(-1, 0) + v.squeeze(-1) * trig[..., 0]   # [2, *B]
+        centre = pose[..., :2].movedim(-1, 0) + move.squeeze(-1) * trig[..., 0]   # [2, *B]
         points = centre.unsqueeze(-1) + self._footprint_radius * trig          # centre and corners
         free, arc, lengths = self.track.probe(points, self._ray_angles(h), self.max_length)
         terminated = (free[..., 1:] == 0).any(-1, keepdim=True)                # a corner on the border
 
         # progress: the signed arc gained since the last on-road position (whose arc is the start's arc
-        # plus the progress so far, modulo a lap); nothing is gained off the road (arc NaN)
+        # plus the progress so far, modulo a lap); nothing is gained off the road (arc NaN). Checkpoints fall at
+        # the same progress for every car: that of a lap from the nominal start.
         half = k(self.track.length / 2.0)
-        ds = torch.remainder(arc.unsqueeze(-1) - (k(self._start_arc) + progress) + half, k(self.track.length)) - half
+        arc0 = k(self._start_arc) if start_arc is None else start_arc
+        ds = torch.remainder(arc.unsqueeze(-1) - (arc0 + progress) + half, k(self.track.length)) - half
         ds = ds.nan_to_num_(nan=0.0)
         progress = progress + ds
         best = torch.maximum(best, progress)
@@ -360,7 +543,7 @@ class CarEnv(EnvBase):
 
         steps = steps + k(1, steps)
         pose = torch.cat([centre.movedim(0, -1), (h * k(180.0 / math.pi)).unsqueeze(-1), v], -1)  # rad2deg
-        out = self._output(pose, v, lengths, progress, best, distance + v, passed, steps)
+        out = self._output(pose, v, lengths, progress, best, distance + move, passed, steps, start_arc)
         truncated = (steps >= k(self.max_steps, steps)) & ~terminated
         out.update({"reward": reward, "terminated": terminated, "truncated": truncated,
                     "done": terminated | truncated})
@@ -371,19 +554,18 @@ class CarEnv(EnvBase):
 
     # -- filters ---------------------------------------------------------------------------------
     def state_space_model(self, kind: str = "radar") -> StateSpaceModel:
-        """The filter's model: ``"radar"`` (one PF per radar, the paper's) or ``"pose"`` (MCL).
+        """The filter's model: ``"radar"`` (one PF per radar, the paper's), ``"pose"`` (MCL) or
+        ``"dead-reckoning"`` (the pose model without its measurement update, one particle).
 
         Sizes and noise scales come from ``configs/car.yaml`` (``filter``) and this env's noise.
         ``model.num_particles`` is the configured particle count (pass it to the filter/transform).
         """
-        from envs.car_models import PoseFilterModel, RadarFilterModel
+        from envs.car_models import DeadReckoningModel, PoseFilterModel, RadarFilterModel
 
-        if kind == "radar":
-            return RadarFilterModel(self)
-        if kind == "pose":
-            return PoseFilterModel(self)
-        raise ValueError(f"kind must be 'radar' or 'pose', got {kind!r}")
-
+        models = {"radar": RadarFilterModel, "pose": PoseFilterModel, "dead-reckoning": DeadReckoningModel}
+        if kind not in models:
+            raise ValueError(f"kind must be one of {list(models)}, got {kind!r}")
+        return models[kind](self)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -19,6 +19,7 @@ from torchpf.models import (
     AdditiveGaussianDynamics,
     GaussianPrior,
     LinearGaussianObservation,
+    OptimalProposalModel,
     StateSpaceModel,
     wrap_angle,
 )
@@ -47,7 +48,10 @@ class _CarControl(nn.Module):
 
 
 class ReadingPrior(nn.Module):
-    """Particles around the first reading, ``N(z, sigma^2)`` (uniform on ``[0, max]`` without one)."""
+    """Particles around the first reading, ``N(z, sigma^2)`` (uniform on ``[0, max]`` without one). The
+    particle filter also re-seeds a radar's cloud from it where a step collapses (``uses_observation``)."""
+
+    uses_observation = True
 
     def __init__(self, sigma: float, max_length: float):
         super().__init__()
@@ -144,9 +148,10 @@ class LocalWallDynamics(nn.Module):
         s = torch.where(ok, num / safe_den, k(self.max_length))
         ds = None
         if slope:  # beyond the wall's reach (behind the car, or past max_length) the reading is max_length: flat
-            inside = ok & (s >= k(0.0)) & (s <= k(self.max_length))
+            inside = ok & (s >= k(0.0)) & (s <= k(self.max_length)) & (d < k(self.max_length - 1.0))
             ds = torch.where(inside, (cos_a.unsqueeze(-1) * ty - sin_a.unsqueeze(-1) * tx) / safe_den, k(0.0))
-        s = torch.where(s < k(0.0), k(self.max_length), s)
+        # behind the car the wall is out of sight; a ray that saw nothing within range keeps seeing nothing
+        s = torch.where((s < k(0.0)) | (d >= k(self.max_length - 1.0)), k(self.max_length), s)
         return s.clamp_(0.0, self.max_length), ds
 
     def sample(self, particles: Tensor, control: Tensor, generator=None) -> Tensor:
@@ -156,10 +161,13 @@ class LocalWallDynamics(nn.Module):
         return mean + sigma * eps
 
 
-class RadarFilterModel(StateSpaceModel, _CarControl):
+class RadarFilterModel(OptimalProposalModel, _CarControl):
     """One filter per radar (model ``batch_shape (5,)``, D = 1): the paper's filter, turn-aware.
 
-    Linear-Gaussian given the local walls (see :class:`LocalWallDynamics`), so
+    Linear-Gaussian given the local walls (see :class:`LocalWallDynamics`), so the particle filter draws
+    from the optimal proposal (:class:`torchpf.models.OptimalProposalModel`): each particle moves toward
+    the reading by the gain ``Q / (Q + R)``, so exact readings pass through (at zero noise ``R`` is the
+    small ``sigma_floor``) and a prediction that misses never throws a finite reading away.
     ``KalmanFilterTransform()`` runs the matching per-radar Kalman filter: the baseline for the
     per-radar particle filter.
     """
@@ -167,7 +175,7 @@ class RadarFilterModel(StateSpaceModel, _CarControl):
     def __init__(self, env: CarEnv):
         fcfg = _cfg()["filter"]["radar"]
         sigma = _observation_sigma(fcfg, env)
-        StateSpaceModel.__init__(
+        OptimalProposalModel.__init__(
             self,
             prior=ReadingPrior(sigma, env.max_length),
             dynamics=LocalWallDynamics(env.radar_angles.cpu(), env.max_length, fcfg["process_sigma"],
@@ -189,12 +197,12 @@ class RadarFilterModel(StateSpaceModel, _CarControl):
 
 
 class RayCastObservation(nn.Module):
-    """``log p(z | pose)``: the 5 readings against rays cast from each particle on the known map,
-    each ``(1 - w) N(z; ray, sigma^2) + w U(0, max_length)``."""
+    """``log p(z | pose)``: the 5 readings against rays cast from each particle on the filter's map
+    (``env.filter_track``), each ``(1 - w) N(z; ray, sigma^2) + w U(0, max_length)``."""
 
     def __init__(self, env: CarEnv, sigma: float, outlier_weight: float):
         super().__init__()
-        self.track, self.angles, self.max_length = env.track, env.radar_angles, env.max_length
+        self.track, self.angles, self.max_length = env.filter_track, env.radar_angles, env.max_length
         self.sigma, self.outlier = float(sigma), float(outlier_weight)
         if not 0.0 <= self.outlier < 1.0:
             raise ValueError(f"outlier_weight must be in [0, 1), got {outlier_weight!r}")
@@ -212,14 +220,30 @@ class RayCastObservation(nn.Module):
         return log_g.sum(-1)
 
 
+def start_pose(env: CarEnv) -> list[float]:
+    """The nominal start (x, y, heading rad): the mean of the pose filters' prior."""
+    return [env.start[0], env.start[1], math.radians(env.start_heading)]
+
+
+def start_prior_sigma(fcfg: dict, env: CarEnv) -> tuple[float, float]:
+    """The pose prior's sigmas (px, deg): the configured ones and the env's start spread, in quadrature. The
+    filter knows how widely the start varies (its stated width), never where this episode's car started."""
+    return (math.hypot(fcfg["prior_sigma_xy"], env.start_spread),
+            math.hypot(fcfg["prior_sigma_heading"], env.start_heading_spread))
+
+
 class PoseFilterModel(StateSpaceModel, _CarControl):
-    """Monte Carlo localisation over (x, y, heading rad) on the known map (D = 3)."""
+    """Monte Carlo localisation over (x, y, heading rad) on the filter's map (D = 3): ``env.filter_track``,
+    which is the env's own map unless the env was built with a differing one.
+
+    The prior is centred on the nominal start with :func:`start_prior_sigma`; the particles move by the
+    commanded controls (the agent's turn and speed, not the car's actuation noise) plus process noise.
+    """
 
     def __init__(self, env: CarEnv):
         fcfg = _cfg()["filter"]["pose"]
-        mean = [env.start[0], env.start[1], math.radians(env.start_heading)]
-        prior = GaussianPrior(mean, [fcfg["prior_sigma_xy"], fcfg["prior_sigma_xy"],
-                                     math.radians(fcfg["prior_sigma_heading"])])
+        xy, heading = start_prior_sigma(fcfg, env)
+        prior = GaussianPrior(start_pose(env), [xy, xy, math.radians(heading)])
         dynamics = AdditiveGaussianDynamics(self._move, 3, [fcfg["process_sigma_xy"], fcfg["process_sigma_xy"],
                                                             math.radians(fcfg["process_sigma_heading"])])
         observation = RayCastObservation(env, _observation_sigma(fcfg, env), fcfg["outlier_weight"])
@@ -244,3 +268,65 @@ class PoseFilterModel(StateSpaceModel, _CarControl):
     def output(self, estimate: Tensor) -> Tensor:
         return self.observation.predict(estimate.unsqueeze(-2)).squeeze(-2)
 
+
+
+class PointPrior(nn.Module):
+    """``s_0 = mean``: every particle at one point (``[D]``)."""
+
+    def __init__(self, mean):
+        super().__init__()
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.get_default_dtype()).reshape(-1))
+        self.state_dim = self.mean.shape[0]
+
+    def sample(self, shape, generator=None, observation: Tensor | None = None) -> Tensor:
+        return self.mean.expand(*shape, self.state_dim).clone()
+
+
+class KinematicDynamics(nn.Module):
+    """``s' = f(s, u)`` with no noise: the car's kinematics driven by the commanded controls."""
+
+    def __init__(self, f, state_dim: int):
+        super().__init__()
+        self.f, self.state_dim = f, int(state_dim)
+
+    def mean(self, particles: Tensor, control: Tensor) -> Tensor:
+        return self.f(particles, control)
+
+    def sample(self, particles: Tensor, control: Tensor, generator=None) -> Tensor:
+        return self.f(particles, control)
+
+
+class Unobserved(nn.Module):
+    """A likelihood that says nothing: ``log p(z | s) = 0`` for every state (the measurement update off)."""
+
+    def __init__(self, obs_dim: int):
+        super().__init__()
+        self.obs_dim = int(obs_dim)
+
+    def log_likelihood(self, observation: Tensor, particles: Tensor) -> Tensor:
+        return particles.new_zeros(particles.shape[:-1])
+
+
+class DeadReckoningModel(StateSpaceModel, _CarControl):
+    """Dead reckoning: the pose filter's knowledge without its measurement update (one particle, D = 3).
+
+    The pose starts at the prior's mean (the nominal start), moves by the commanded controls with the same
+    kinematics as :class:`PoseFilterModel` and no noise, and is never weighted by the readings; the net
+    gets the 5 rays cast from it on the filter's map. It is the trivial estimator with the pose filter's
+    knowledge: on a deterministic car from the nominal start it returns the true rays exactly, so a gain
+    of the pose filter over no filter there is dead reckoning's, not filtering's. Run it with one particle
+    (``num_particles`` is 1).
+    """
+
+    def __init__(self, env: CarEnv):
+        StateSpaceModel.__init__(self, PointPrior(start_pose(env)), KinematicDynamics(PoseFilterModel._move, 3),
+                                 Unobserved(5), observation_key="observation")
+        self.rays = RayCastObservation(env, 1.0, 0.0)
+        self._setup_control(env)
+        self.num_particles = 1
+
+    def control(self, tensordict) -> Tensor:
+        return self.car_control(tensordict)
+
+    def output(self, estimate: Tensor) -> Tensor:
+        return self.rays.predict(estimate.unsqueeze(-2)).squeeze(-2)

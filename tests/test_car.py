@@ -318,6 +318,202 @@ def test_plot_track(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------
+# The car differing from any filter's model: actuation noise, a random start, a filter map of its own
+# ----------------------------------------------------------------------------------------------
+KNOBS_AT_ZERO = dict(heading_noise=0.0, speed_noise=0.0, start_spread=0.0, start_heading_spread=0.0,
+                     filter_map_shift=(0, 0), filter_map_blur=0.0)
+PATTERN = [FASTER, LEFT, LEFT, RIGHT, SLOWER, RIGHT, FASTER, LEFT, RIGHT, RIGHT]
+
+
+def _wrapped_deg(d):
+    return torch.remainder(d + 180.0, 360.0) - 180.0
+
+
+def test_every_knob_at_zero_gives_todays_rollout_bit_for_bit():
+    runs, states = [], []
+    for kwargs in ({}, KNOBS_AT_ZERO):
+        env = CarEnv(batch_size=[2, 3], angle_noise=10.0, distance_noise=25.0, max_steps=20, seed=3, **kwargs)
+        assert set(env.state_spec.keys()) == set(STATE_KEYS) and env.filter_track is env.track
+        runs.append(env.rollout(45, policy=CenteringPolicy("observation"), break_when_any_done=False))
+        states.append(env.generator.get_state())
+    assert set(runs[0].keys(True, True)) == set(runs[1].keys(True, True))
+    for key in runs[0].keys(True, True):
+        assert torch.equal(runs[0][key], runs[1][key]), key
+    assert torch.equal(states[0], states[1])  # no extra random draws either
+    # without readings' noise nothing at all is drawn: a knob at 0 draws nothing
+    env = CarEnv(batch_size=[4], max_steps=20, seed=3, **KNOBS_AT_ZERO)
+    state = env.generator.get_state()
+    env.rollout(45, policy=CenteringPolicy(), break_when_any_done=False)
+    assert torch.equal(env.generator.get_state(), state)
+
+
+def test_heading_noise_changes_the_path_not_the_commanded_speed_or_actions():
+    clean, noisy = CarEnv(batch_size=[32], seed=0), CarEnv(batch_size=[32], heading_noise=2.0, seed=0)
+    a, b = drive(clean, PATTERN * 2), drive(noisy, PATTERN * 2)
+    for x, y in zip(a, b):
+        assert torch.equal(x["speed"], y["speed"]) and torch.equal(x["pose"][:, 3], y["pose"][:, 3])
+    assert (b[-1]["pose"][:, :2] - a[-1]["pose"][:, :2]).norm(dim=-1).min() > 0.1
+    # the true heading is the commanded turns plus N(0, 2 deg) per step, summed (it accumulates)
+    turn = torch.tensor([{LEFT: 10.0, RIGHT: -10.0}.get(act, 0.0) for act in PATTERN * 2])
+    h = torch.stack([o["pose"][:, 2] for o in b])                                 # [T, B]
+    steps = _wrapped_deg(torch.diff(h, dim=0, prepend=torch.zeros(1, 32)) - turn[:, None])
+    assert 1.6 < steps.std().item() < 2.4 and steps.mean().abs() < 0.3
+    drift = _wrapped_deg(h[-1] - torch.stack([o["pose"][:, 2] for o in a])[-1])
+    assert 0.6 * 2.0 * 20 ** 0.5 < drift.std() < 1.4 * 2.0 * 20 ** 0.5
+
+
+def test_speed_key_is_the_commanded_speed_while_distance_is_the_slipped_one():
+    clean, slip = CarEnv(batch_size=[32], seed=0), CarEnv(batch_size=[32], speed_noise=4.0, seed=0)
+    a, b = drive(clean, PATTERN), drive(slip, PATTERN)
+    prev = slip.reset()
+    moved = []
+    for x, y in zip(a, b):
+        assert torch.equal(x["speed"], y["speed"]) and torch.equal(y["pose"][:, 3:], y["speed"])
+        moved.append(y["distance"] - prev["distance"])
+        # the car moved along its heading by the slipped distance, not by its speed
+        torch.testing.assert_close((y["pose"][:, :2] - prev["pose"][:, :2]).norm(dim=-1, keepdim=True), moved[-1],
+                                   atol=1e-3, rtol=1e-4)
+        prev = y
+    slips = torch.stack(moved) - torch.stack([o["speed"] for o in b])
+    assert (torch.stack(moved) >= 0).all() and 3.2 < slips.std().item() < 4.8
+    assert (b[-1]["distance"] - torch.stack([o["speed"] for o in b]).sum(0)).abs().min() > 1e-3
+    assert torch.equal(a[-1]["distance"], torch.stack([o["speed"] for o in a]).sum(0))
+
+
+def _footprint_clear(env, pose):
+    x, y, h = pose[..., 0], pose[..., 1], pose[..., 2].deg2rad()
+    return ~env._crashed(x, y, h) & ~env.track.is_border(x, y)
+
+
+def test_random_start_spreads_cars_about_the_nominal_start_off_the_border():
+    env = CarEnv(batch_size=[512], start_spread=8.0, start_heading_spread=4.0, seed=0)
+    assert (env.start, env.start_heading, env.start_spread, env.start_heading_spread) == ((830.0, 920.0), 0.0, 8.0, 4.0)
+    assert set(env.state_spec.keys()) == set(STATE_KEYS) | {"start_arc"}
+    check_env_specs(env)
+    first, second = env.reset()["pose"], env.reset()["pose"]
+    assert not torch.equal(first, second)  # a new draw at every reset
+    for pose, (nx, ny) in ((first, env.start), (second, env.start)):
+        assert pose[:, 0].unique().numel() == 512 and pose[:, 2].unique().numel() > 500
+        assert _footprint_clear(env, pose).all() and (pose[:, 3] == env.start_speed).all()
+        for column, centre, sigma in ((0, nx, 8.0), (1, ny, 8.0), (2, 0.0, 4.0)):
+            v = pose[:, column]
+            assert 0.85 * sigma < v.std() < 1.15 * sigma and abs(v.mean() - centre) < 0.2 * sigma, column
+    # only the heading spread: x and y stay the nominal ones
+    pose = CarEnv(batch_size=[64], start_heading_spread=4.0, seed=0).reset()["pose"]
+    assert (pose[:, :2] == torch.tensor(env.start)).all() and pose[:, 2].std() > 2.0
+    pose = CarEnv(batch_size=[4], start_spread=0.0, start_heading_spread=0.0).reset()["pose"]
+    assert (pose == torch.tensor([830.0, 920.0, 0.0, 20.0])).all()
+
+
+def test_random_start_redraws_starts_whose_footprint_touches_the_border():
+    # a 100 px high road: the car's centre must stay within about 30 px of y = 60, the spread is 25 px
+    env = CarEnv(batch_size=[400], track=box_track(width=400, start=(200.5, 60.5)), start_spread=25.0, seed=1)
+    pose = env.reset()["pose"]
+    assert _footprint_clear(env, pose).all()
+    assert (pose[:, :2] != torch.tensor([200.5, 60.5])).any(-1).float().mean() > 0.95  # few fall back to nominal
+    naive = torch.tensor([200.5, 60.5]) + 25.0 * torch.randn(400, 2, generator=torch.Generator().manual_seed(0))
+    naive = torch.cat([naive, torch.zeros(400, 2)], -1)
+    assert (~_footprint_clear(env, naive)).float().mean() > 0.2  # one draw per car would often touch a wall
+
+
+def test_random_start_progress_starts_at_zero_for_every_car():
+    env = CarEnv(batch_size=[64], start_spread=15.0, start_heading_spread=3.0, seed=2)
+    td = env.reset()
+    for key in ("progress", "best_progress", "distance", "checkpoints", "laps"):
+        assert (td[key] == 0).all(), key
+    torch.testing.assert_close(td["start_arc"].squeeze(-1), env.track.arc_at(td["pose"][:, 0], td["pose"][:, 1]))
+    assert td["start_arc"].std() > 5.0  # the cars start at different arcs of the centre line
+    td["action"] = torch.full((64,), FASTER)
+    out = env.step(td)["next"]
+    # one step of 22 px roughly along the road: progress is that (arc cells are 4 px), not the start's offset
+    assert (out["progress"] - 22.0).abs().max() < 8.0
+    assert torch.equal(out["reward"], out["progress"])
+    # over a longer drive checkpoints fall at the same progress for every car (that of the nominal start)
+    env = CarEnv(batch_size=[8], start_spread=15.0, start_heading_spread=3.0, seed=3)
+    td = env.rollout(120, policy=CenteringPolicy(), break_when_any_done=False)["next"][:, -1]
+    s, a0 = env.track.checkpoint_spacing, env._start_arc
+    want = torch.floor((a0 + td["best_progress"]) / s) - math.floor(a0 / s)
+    assert torch.equal(td["checkpoints"], want.long()) and (td["checkpoints"] >= 3).all()
+
+
+def test_random_start_partial_reset_leaves_other_rows_untouched():
+    env = CarEnv(batch_size=[4], start_spread=10.0, start_heading_spread=3.0, distance_noise=5.0, seed=4)
+    before = drive(env, [LEFT, FASTER, RIGHT])[-1]
+    mask = torch.tensor([[True], [False], [True], [False]])
+    after = env.reset(before.clone().set("_reset", mask))
+    for key in ("pose", "progress", "distance", "true_radar", "start_arc", "episode_steps"):
+        assert torch.equal(after[key][1::2], before[key][1::2]), key
+    assert (after["pose"][::2] != before["pose"][::2]).all() and after["distance"][::2].eq(0).all()
+    assert (after["pose"][0, :2] != after["pose"][2, :2]).all()  # each reset row draws its own start
+    assert _footprint_clear(env, after["pose"]).all()
+    after["action"] = torch.full((4,), FASTER)
+    nxt = env.step(after)["next"]
+    assert torch.equal(nxt["start_arc"], after["start_arc"])  # the start arc is state, carried on
+
+
+def test_actuation_and_start_noise_draw_per_block_of_cars():
+    from torchpf.rng import BlockGenerators
+
+    kwargs = dict(heading_noise=2.0, speed_noise=3.0, start_spread=6.0, start_heading_spread=2.0)
+    both = CarEnv(batch_size=[5], **kwargs)
+    both.generator = BlockGenerators([torch.Generator().manual_seed(s) for s in (1, 2)], [3, 2])
+    alone = CarEnv(batch_size=[2], seed=2, **kwargs)
+    for x, y in zip(drive(both, PATTERN), drive(alone, PATTERN)):
+        assert torch.equal(x["pose"][3:], y["pose"]) and torch.equal(x["start_arc"][3:], y["start_arc"])
+
+
+def test_filter_track_is_the_env_track_unless_shifted_or_blurred():
+    for env in (CarEnv(batch_size=[2]), CarEnv(batch_size=[2], filter_map_shift=[0, 0], filter_map_blur=0)):
+        assert env.filter_track is env.track and (env.filter_map_shift, env.filter_map_blur) == ((0, 0), 0.0)
+
+
+def test_shifted_filter_map_border_is_the_env_border_shifted():
+    env = CarEnv(batch_size=[2], filter_map_shift=(5, -3))
+    ft, b = env.filter_track, env.track.border
+    assert ft is env.filter_track and ft is not env.track and env.filter_map_shift == (5, -3)
+    assert torch.equal(ft.border[:-3, 5:], b[3:, :-5])
+    assert ft.border[:, :5].all() and ft.border[-3:].all()  # moved in from off the map: border
+    assert (ft.start, ft.start_heading) == (env.track.start, env.track.start_heading)
+    # the same centre line (resampled again by the Track: float round-off)
+    torch.testing.assert_close(ft.centerline, env.track.centerline, atol=1e-3, rtol=0)
+    assert ft.device == env.track.device
+    assert ft.to("cpu").border.shape == b.shape
+    # the radars on the filter map read what they read on the env's map from (x - dx, y - dy)
+    x, y, a = torch.tensor(830.25), torch.tensor(920.5), torch.linspace(-math.pi, math.pi, 16, dtype=torch.float64)
+    got = ft.cast(x.double(), y.double(), a)
+    assert torch.equal(got, env.track.cast(x.double() - 5, y.double() + 3, a))
+    assert not torch.equal(got, env.track.cast(x.double(), y.double(), a))
+
+
+@pytest.mark.parametrize("track", ["default", "box"])
+def test_blurred_filter_map_differs_from_the_env_map(track):
+    track = box_track() if track == "box" else track
+    env = CarEnv(batch_size=[2], track=track, filter_map_blur=4.0)
+    ft, b = env.filter_track, env.track.border
+    changed = ft.border != b
+    assert changed.any() and changed.float().mean() < 0.01  # corners round, straight walls stay
+    assert (ft.start, ft.start_heading) == (env.track.start, env.track.start_heading)
+    if track != "default":  # the box's road corners round off: the border grows into them
+        assert ft.border[10:14, 10:14].any() and not b[10:14, 10:14].any() and torch.equal(ft.border[40:80], b[40:80])
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(heading_noise=-1.0), "heading_noise"), (dict(heading_noise=float("nan")), "heading_noise"),
+    (dict(speed_noise="x"), "speed_noise"), (dict(speed_noise=float("inf")), "speed_noise"),
+    (dict(start_spread=-0.1), "start_spread"), (dict(start_heading_spread=float("nan")), "start_heading_spread"),
+    (dict(filter_map_blur=-2), "filter_map_blur"),
+    (dict(filter_map_shift=(1, 2, 3)), "filter_map_shift .*2 values"), (dict(filter_map_shift=5), "filter_map_shift"),
+    (dict(filter_map_shift=(1.5, 0)), "filter_map_shift .*whole"), (dict(filter_map_shift="12"), "filter_map_shift"),
+    (dict(filter_map_shift=(float("nan"), 0)), "filter_map_shift"),
+    (dict(filter_map_shift=(0, 5000)), "filter_map_shift .*start"),
+])
+def test_bad_mismatch_arguments_raise_naming_the_argument(kwargs, match):
+    with pytest.raises(ValueError, match=match) as err:
+        CarEnv(batch_size=[1], **kwargs)
+    assert repr(next(iter(kwargs.values())))[:3] in str(err.value)
+
+
+# ----------------------------------------------------------------------------------------------
 # Pinned trajectories: fixed seeds, values recorded from the env before its step was rewritten for speed
 # ----------------------------------------------------------------------------------------------
 # (sum, weighted sum) in float64 of each key over a whole trajectory (weights 1 + (i + 1) % 97 over the
@@ -357,14 +553,14 @@ PINNED = {
         "true_radar": (7944.0, 326603.0), "reward": (-240.0, -2868.0), "progress": (-9764.0, -439964.0),
         "best_progress": (5296.0, 230560.0), "checkpoints": (29.0, 1216.0), "laps": (-91.0, -3836.0),
         "distance": (33378.0, 1551872.0), "terminated": (98.0, 4774.0), "truncated": (0.0, 0.0)},
-    "radar_pf_b8": {
-        "pose": (735599.2202512311, 35653413.06377729), "observation": (233678.59197836928, 11320860.974056168),
-        "true_radar": (194172.0, 9297820.0), "reward": (12390.386474609375, 637383.3276367188),
-        "progress": (187903.005859375, 9485766.33178711), "best_progress": (187903.005859375, 9485766.33178711),
-        "checkpoints": (529.0, 25820.0), "laps": (0.0, 0.0), "distance": (214050.0, 10717450.0),
-        "terminated": (85.0, 4504.0), "truncated": (0.0, 0.0),
-        "measurement": (202903.36519870162, 9747999.669696111), "pf/ess": (37974.70190834999, 1845111.0984852314),
-        "pf/log_evidence": (-321817.3101167679, -15677904.197105408)},
+    "radar_pf_b8": {  # the per-radar filter on its optimal proposal, re-seeded where it collapses
+        "pose": (700637.6827673442, 33841487.44202505), "observation": (235978.27593570948, 11433030.539961278),
+        "true_radar": (200007.0, 9682280.0), "reward": (10158.673095703125, 497380.57080078125),
+        "progress": (198105.21875, 9942874.280517578), "best_progress": (198105.21875, 9942874.280517578),
+        "checkpoints": (589.0, 28223.0), "laps": (0.0, 0.0), "distance": (215890.0, 10810270.0),
+        "terminated": (82.0, 4061.0), "truncated": (0.0, 0.0),
+        "measurement": (211491.36509036645, 10262424.676774178), "pf/ess": (40160.753754258156, 1937884.7265378237),
+        "pf/log_evidence": (-321594.9688014984, -15648475.132050514)},
     "pose_pf_b4": {
         "pose": (211557.36819458008, 10234635.347179413), "observation": (71454.0, 3415637.0),
         "true_radar": (71666.0, 3411940.0), "reward": (3379.546875, 164461.1533203125),

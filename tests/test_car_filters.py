@@ -179,3 +179,42 @@ def test_per_radar_filters_follow_the_motion_driving_at_a_wall(filt):
                                                policy=_straight)
     assert front <= 0.7 * raw_front, (raw_front, front, front / raw_front)
     assert filtered <= 0.7 * raw, (raw, filtered, filtered / raw)
+
+
+# ---- exact readings and collapses ------------------------------------------------------------------
+def per_radar_rmse(angle_noise, distance_noise, cars=16, steps=150, seed=0) -> torch.Tensor:
+    """The per-radar particle filter's RMSE ``[5]`` (px) against ``true_radar`` on the centering driver's drive."""
+    env = CarEnv(batch_size=[cars], angle_noise=angle_noise, distance_noise=distance_noise, seed=seed)
+    model = env.state_space_model("radar")
+    gen = torch.Generator().manual_seed(seed)
+    f = ParticleFilter(model, num_particles=model.num_particles)
+    td = env.reset()
+    state = f.init((cars, 5), observation=model.measurement(td), generator=gen)
+    alive, errors = torch.ones(cars, dtype=torch.bool), []
+    for _ in range(steps):
+        td["action"] = centering_policy(td)
+        nxt = env.step(td)["next"]
+        state = f.step(state, model.measurement(nxt), model.control(td), generator=gen)
+        errors.append((model.output(f.estimate(state)) - nxt["true_radar"])[alive])
+        alive &= ~nxt["done"][..., 0]
+        td = nxt
+    return torch.cat(errors).square().mean(0).sqrt()
+
+
+def test_per_radar_filter_returns_exact_readings_on_every_radar():
+    # measured [0.51, 0.44, 0.44, 0.44, 0.49] px (16 cars, 150 steps); the bootstrap filter's was [0.5, 28, 8, 30, 1]
+    assert (per_radar_rmse(0.0, 0.0) < 2.0).all()
+
+
+def test_per_radar_filter_keeps_a_finite_reading_its_prediction_misses_by_far():
+    env = CarEnv(batch_size=[2], seed=0)
+    model = env.state_space_model("radar")
+    f = ParticleFilter(model, num_particles=model.num_particles)
+    gen = torch.Generator().manual_seed(0)
+    td = env.reset()
+    state = f.init((2, 5), observation=model.measurement(td), generator=gen)
+    td["action"] = torch.tensor([FASTER, FASTER])
+    reading = td["observation"].clone()
+    reading[0] = torch.tensor([250.0, 5.0, 290.0, 10.0, 280.0])  # every radar hundreds of px off its prediction
+    state = f.step(state, reading.unsqueeze(-1), model.control(td), generator=gen)
+    assert (model.output(f.estimate(state))[0] - reading[0]).abs().max() < 5.0

@@ -19,6 +19,8 @@ from torchpf import FilterState, KalmanFilter, ParticleFilter, ParticleFilterTra
 from torchpf.models import (
     GaussianPrior,
     LinearGaussianDynamics,
+    LinearGaussianObservation,
+    OptimalProposalModel,
     RangeBearingObservation,
     StateSpaceModel,
     wrap_angle,
@@ -27,6 +29,53 @@ from torchpf.models import (
 
 def _gen(seed):
     return torch.Generator().manual_seed(seed)
+
+
+# ---------------------------------------------------------------------------------------------
+# The optimal proposal (torchpf.models.OptimalProposalModel)
+# ---------------------------------------------------------------------------------------------
+def _optimal(process=0.07, obs=0.05, prior=0.07):
+    return OptimalProposalModel(GaussianPrior(torch.zeros(2), prior), LinearGaussianDynamics(2, process),
+                                LinearGaussianObservation(2, obs))
+
+
+def test_optimal_proposal_tracks_the_kalman_filter_closer_than_the_bootstrap_at_few_particles(random_walk,
+                                                                                                simulate):
+    _, obs = simulate(30, 256, _gen(0))
+    km, kstate = KalmanFilter(random_walk()).run(obs)
+    optimal, ostate = ParticleFilter(_optimal(), num_particles=30).run(obs, generator=_gen(1))
+    bootstrap, bstate = ParticleFilter(random_walk(), num_particles=30).run(obs, generator=_gen(1))
+    gap_optimal = (optimal - km).square().mean().sqrt()
+    gap_bootstrap = (bootstrap - km).square().mean().sqrt()
+    assert gap_optimal < 0.6 * gap_bootstrap
+    # its evidence is the exact log-likelihood's estimate with a far smaller downward bias
+    bias_optimal = float((ostate.log_evidence - kstate.log_evidence).mean())
+    bias_bootstrap = float((bstate.log_evidence - kstate.log_evidence).mean())
+    assert -1.0 < bias_optimal < 0.0 and bias_optimal > 0.2 * bias_bootstrap
+
+
+def test_optimal_proposal_passes_an_exact_reading_through_however_far_the_prediction_misses():
+    pf = ParticleFilter(_optimal(process=1.0, obs=1e-4), num_particles=16)
+    state = pf.init((4,), generator=_gen(0))
+    z = torch.tensor([[500.0, -300.0], [0.0, 0.0], [1e3, 1e3], [-2.0, 7.0]])
+    state = pf.step(state, z, generator=_gen(1))
+    assert torch.allclose(pf.estimate(state), z, atol=1e-2)
+    assert torch.isfinite(state.log_weights).all()
+
+
+def test_optimal_proposal_predicts_only_where_the_reading_is_not_finite_and_counts_the_collapse():
+    pf = ParticleFilter(_optimal(), num_particles=16)
+    state = pf.init((3,), generator=_gen(0))
+    z = torch.tensor([[0.1, 0.1], [float("nan"), 0.0], [float("inf"), float("inf")]])
+    new = pf.step(state, z, generator=_gen(1))
+    assert torch.isfinite(new.particles).all() and torch.isfinite(pf.estimate(new)).all()
+    assert new.collapses.tolist() == [0, 1, 1]
+
+
+def test_optimal_proposal_refuses_an_observation_it_cannot_invert():
+    with pytest.raises(ValueError, match="RangeBearingObservation"):
+        OptimalProposalModel(GaussianPrior(torch.zeros(2), 1.0), LinearGaussianDynamics(2, 0.1),
+                             RangeBearingObservation(0.07, 0.05))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ run alone, also across kill and resume)."""
 from __future__ import annotations
 
 import configparser
+import functools
 import json
 import os
 import random
@@ -22,6 +23,7 @@ from neat.genes import DefaultConnectionGene, DefaultNodeGene
 from neat.graphs import feed_forward_layers
 
 import configs
+from envs.car_arms import car_env
 from tests.cli_exit import expect_one_line_exit
 from trainers import experiments
 from trainers import feed_forward as ff
@@ -457,7 +459,7 @@ def test_other_pf_model_and_track_reach_the_env_also_from_a_config_file(tmp_path
     metrics = run(tmp_path, "pose", "--config", str(tmp_path / "pose.yaml"), "--pop-size", "4", "--max-steps", "8")
     cfg = read_json(tmp_path / "pose" / "config.json")
     assert (cfg["filter"], cfg["pf_model"], cfg["track"]) == ("pf", "pose", "oval")
-    env = nb.make_env(2, "pf", "oval", 5.0, 10.0, 8, "pose", "cpu")
+    env = car_env("pose", 2, track="oval", angle_noise=5.0, distance_noise=10.0, max_steps=8)
     assert type(env.transform.model).__name__ == "PoseFilterModel" and env.base_env.track.name == "oval"
     assert metrics["generations"] == 1 and np.isfinite(metrics["best"])
 
@@ -543,7 +545,7 @@ def test_resume_refuses_a_flag_that_changes_the_experiment(tmp_path, finished_ru
 @pytest.mark.parametrize("flags, match", [
     (["--device", "cuda"], "--device"), (["--device", "tpu"], "--device"), (["--threads", "-1"], "--threads"),
     (["--seed", "-1"], "--seed"), (["--seed", str(2**31)], "--seed"), (["--generations", "41"], "--generations"),
-    (["--generations", "0"], "--generations"), (["--pop-size", "1"], "--pop-size"), (["--filter", "kf"], "--filter"),
+    (["--generations", "0"], "--generations"), (["--pop-size", "1"], "--pop-size"), (["--filter", "ukf"], "--filter"),
     (["--angle-noise", "nan"], "--angle-noise"), (["--track", "nosuch"], "track"),
     (["--neat-config", "missing.ini"], "missing.ini"),
     (["--seeds", "3", "1", "3"], "--seeds 3 1 3: seed 3 appears twice"),
@@ -602,6 +604,23 @@ def test_cli_errors_are_one_line_exit_2_in_a_subprocess(tmp_path, flags):
 # ------------------------------------------------------------------------------------------------
 
 
+def test_sweep_units_name_every_track_car_setting_level_and_arm_and_pass_the_car_flags(tmp_path):
+    cars = {"deterministic": {}, "actuation": {"--heading-noise": 1.0, "--start-spread": 10.0}}
+    units = experiments.neat_sweep_units(tmp_path, seeds=[3, 4], levels=[[20, 50]], filters=["dead-reckoning", "pose"],
+                                         cars=cars, tracks=["default", "maps/drawn.png"])
+    assert [u.out.name for u in units] == [
+        "dead-reckoning-a20-d50", "pose-a20-d50", "dead-reckoning-a20-d50-actuation", "pose-a20-d50-actuation",
+        "dead-reckoning-a20-d50-drawn", "pose-a20-d50-drawn", "dead-reckoning-a20-d50-actuation-drawn",
+        "pose-a20-d50-actuation-drawn"]
+    actuated = units[3]
+    assert (actuated.meta["car"], actuated.meta["track"], actuated.meta["filter"]) == ("actuation", "default", "pose")
+    argv = " ".join(actuated.argv)
+    assert "--filter pf --pf-model pose" in argv and "--heading-noise 1.0 --start-spread 10.0" in argv
+    assert "--seeds 3 4" in argv and "--track default" in argv and "--heading-noise" not in " ".join(units[1].argv)
+    with pytest.raises(ValueError, match="'ukf'"):
+        experiments.neat_sweep_units(tmp_path, filters=["ukf"])
+
+
 def test_sweep_runs_every_arm_and_level_with_the_seeds_side_by_side_and_reuses_finished_units(tmp_path):
     out = tmp_path / "sweep"
     flags = ["--generations", "2", "--max-steps", "8", "--pop-size", "4", "--episodes-per-genome", "1",
@@ -609,7 +628,8 @@ def test_sweep_runs_every_arm_and_level_with_the_seeds_side_by_side_and_reuses_f
     arms = ["none", "pf", "pose"]
 
     def sweep():
-        return experiments.neat_sweep(out, seeds=[0, 1], levels=[[5, 10]], filters=arms, flags=flags, progress=False)
+        return experiments.neat_sweep(out, seeds=[0, 1], levels=[[5, 10]], filters=arms, flags=flags, progress=False,
+                                      cars={"deterministic": {}})
 
     summary = sweep()
     assert {u["status"] for u in summary["units"].values()} == {"done"} and len(summary["units"]) == 3
@@ -742,9 +762,8 @@ def test_seeds_side_by_side_with_noise_and_the_filter_equal_their_runs_alone(tmp
         same_run(tmp_path / "multi" / f"seed-{k}", tmp_path / f"alone-{k}")
 
 
-@pytest.mark.parametrize("filter_name, pf_model, pop", [("none", "radar", 16), ("pf", "radar", 16),
-                                                          ("pf", "pose", 6)])
-def test_side_by_side_returns_and_poses_per_seed_equal_those_alone(filter_name, pf_model, pop):
+@pytest.mark.parametrize("arm, pop", [("none", 16), ("pf", 16), ("pose", 6)])
+def test_side_by_side_returns_and_poses_per_seed_equal_those_alone(arm, pop):
     """Each seed's block of cars has its own generators (``torchpf.BlockGenerators``) for the env's noise and the
     filter's draws, so its returns and trajectories side by side are bit for bit those of its cars alone; one
     stream for the whole batch (the first seed's) gives other draws, and other returns."""
@@ -752,7 +771,8 @@ def test_side_by_side_returns_and_poses_per_seed_equal_those_alone(filter_name, 
     for config in configs_:
         config.pop_size = pop
     groups = [list(neat.Population(config, seed=k).population.values()) for k, config in zip(seeds, configs_)]
-    evaluator = nb.Evaluator(filter_name, "default", 20.0, 50.0, 2, 40, 30.0, pf_model=pf_model)
+    factory = functools.partial(car_env, arm, angle_noise=20.0, distance_noise=50.0, max_steps=40)
+    evaluator = nb.Evaluator(factory, 2, 40, 30.0)
     side = evaluator.returns(groups, configs_[0], seeds, record_pose=True)
     for (returns, poses), group, config, k in zip(side, groups, configs_, seeds):
         [(alone, alone_poses)] = evaluator.returns([group], config, [k], record_pose=True)

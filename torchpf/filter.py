@@ -8,15 +8,21 @@ One :meth:`ParticleFilter.step` per time step, for every row of any batch shape 
 3. weight: ``lw += log p(z | s')``, normalise with ``logsumexp``; the normaliser is the row's
    log-evidence increment ``log p(z_t | z_<t)``.
 
+A model with a ``propose(particles, control, observation, generator) -> (particles, log-weight
+increments)`` method (:class:`torchpf.models.OptimalProposalModel`) does steps 2 and 3 its own way: it
+moves the particles given the reading and returns their weights' increments.
+
 Resampling is done lazily at the start of the next step so that the state a step returns (and
 its estimate, the weighted mean) comes from the weighted particles, before resampling noise.
 
 Collapse: where every likelihood of a row is zero (below float64's smallest normal number, about
 ``exp(-708)``, see ``collapse_log_likelihood``), NaN or inf (an outlier, a NaN reading), the row keeps
 its predicted particles and previous weights, adds nothing to its evidence and counts one collapse in
-``state.collapses``. A NaN or infinite control is a failed step too: the row keeps the cloud it had
-before the step, adds nothing to its evidence and counts one collapse. No NaN or inf ever reaches the
-outputs.
+``state.collapses``; where the model's prior is drawn around a reading (``prior.uses_observation``, as the
+car's per-radar filter's is), a row that collapses on a finite reading is drawn afresh around it instead, so
+a reading the prediction missed by far is never thrown away. A NaN or infinite control is a failed step
+too: the row keeps the cloud it had before the step, adds nothing to its evidence and counts one collapse.
+No NaN or inf ever reaches the outputs.
 
 Gradients (``gradient=``): ``None`` detaches the weights at resampling; ``"stop_gradient"`` uses
 the estimator of Scibior & Wood (2021), ``lw = -log N + lw[a] - stop_grad(lw[a])``, which leaves
@@ -280,7 +286,20 @@ class ParticleFilter(nn.Module):
             new = self._step_in_chunks(state, chunks, generator)
         else:
             new = self._predict_and_weight(self._maybe_resample(state, generator), observation, control, generator)
-        return new if failed is None else self._keep_rows(state, new, failed)
+        new = new if failed is None else self._keep_rows(state, new, failed)
+        if observation is not None and getattr(getattr(self.model, "prior", None), "uses_observation", False):
+            new = self._reseed(new, state.collapses, observation, generator)
+        return new
+
+    def _reseed(self, new: FilterState, collapses_before: Tensor, observation: Tensor, generator) -> FilterState:
+        """The rows that collapsed at this step with a finite reading, drawn afresh from the prior around it
+        (for a model whose prior takes the reading); their evidence and collapse count are kept."""
+        rows = (new.collapses > collapses_before) & torch.isfinite(observation).all(-1)
+        if not bool(rows.any()):
+            return new
+        fresh = self.reset(new, rows, observation, generator)
+        return FilterState(fresh.particles, fresh.log_weights, new.log_evidence, new.collapses, fresh.weights,
+                           fresh.ess)
 
     def update(self, state: FilterState, observation: Tensor) -> FilterState:
         """Weight by ``log p(z | s)``, normalise, accumulate the evidence, handle collapse."""
@@ -382,17 +401,22 @@ class ParticleFilter(nn.Module):
 
     def _predict_and_weight(self, state: FilterState, observation: Tensor | None, control,
                             generator: torch.Generator | None) -> FilterState:
+        propose = getattr(self.model, "propose", None)
+        if observation is not None and propose is not None:  # a model with its own proposal (optimal)
+            particles, ll = propose(state.particles, control, observation.to(state.particles.dtype), generator)
+            return self._update(state._replace(particles=particles), observation, ll)
         particles = self.model.propagate(state.particles, control, generator=generator)
         if observation is None:
             return FilterState(particles, *state[1:], state.weights, state.ess)
         return self._update(state._replace(particles=particles), observation)
 
-    def _update(self, state: FilterState, observation: Tensor) -> FilterState:
-        """``log w + log p(z | s)``, normalised. Every row is computed the same way (a just-resampled row, with its
-        ``-log N`` weights, too) on either path, so a row's bits depend on its own values alone, whatever the
-        other rows of the batch hold or how the batch is split."""
+    def _update(self, state: FilterState, observation: Tensor, ll: Tensor | None = None) -> FilterState:
+        """``log w + log p(z | s)`` (or the proposal's increments ``ll``), normalised. Every row is computed the
+        same way (a just-resampled row, with its ``-log N`` weights, too) on either path, so a row's bits depend
+        on its own values alone, whatever the other rows of the batch hold or how the batch is split."""
         particles, lw = state.particles, state.log_weights
-        ll = self.model.log_likelihood(observation.to(particles.dtype), particles)
+        if ll is None:
+            ll = self.model.log_likelihood(observation.to(particles.dtype), particles)
         if ll.shape != lw.shape:
             raise ValueError(f"log-likelihood has shape {tuple(ll.shape)}, expected {tuple(lw.shape)}")
         floor = self._collapse_floor(ll.dtype)

@@ -412,3 +412,50 @@ class StateSpaceModel(nn.Module):
     def output(self, estimate: Tensor) -> Tensor:
         """What the transform writes in place of the observation, from the estimate."""
         return estimate
+
+
+class OptimalProposalModel(StateSpaceModel):
+    """A :class:`StateSpaceModel` whose particle filter draws from the locally optimal proposal.
+
+    For additive Gaussian dynamics ``s' = f(s, u) + w``, ``w ~ N(0, Q(u))`` with diagonal ``Q``, and an
+    identity-matrix Gaussian observation ``z = s' + v``, ``v ~ N(0, R)`` with diagonal ``R``, the proposal
+    ``p(s' | s, z)`` is Gaussian per dimension (Doucet, Godsill & Andrieu 2000):
+
+    * mean ``f + k (z - f)`` with gain ``k = Q / (Q + R)``, variance ``Q R / (Q + R)``;
+    * weight increment ``p(z | s) = N(z; f, Q + R)``, which depends on the particle before the move.
+
+    So the cloud always moves toward the reading: as ``R -> 0`` the particles (and the estimate) equal
+    the reading whatever the prediction missed by, and a step where the prediction is far off weighs
+    particles by ``Q + R`` rather than by a narrow ``R``, where a bootstrap filter's weights would all
+    underflow. A dimension whose reading is not finite is predicted only (gain 0) and its log-weight
+    increment is NaN, which the filter counts as a collapse.
+
+    The dynamics need ``mean(particles, control)`` and ``covariance(control)`` (``[..., D, D]``, read
+    as its diagonal); the observation must be a :class:`LinearGaussianObservation` with the identity
+    matrix.
+    """
+
+    def __init__(self, prior: nn.Module, dynamics: nn.Module, observation: nn.Module,
+                 observation_key: str | tuple = "observation", batch_shape: Sequence[int] = ()):
+        if not isinstance(observation, LinearGaussianObservation) or not observation._identity:
+            raise ValueError(f"the optimal proposal needs a LinearGaussianObservation with the identity matrix, "
+                             f"got {type(observation).__name__}")
+        super().__init__(prior, dynamics, observation, observation_key, batch_shape)
+
+    def propose(self, particles: Tensor, control: Tensor | None, observation: Tensor,
+                generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        """Particles ``[*B, N, D]`` moved by the proposal given ``observation [*B, D]``, and their
+        log-weight increments ``log p(z | s)`` ``[*B, N]``."""
+        f = self.dynamics.mean(particles, control)
+        q = self.dynamics.covariance(control).diagonal(dim1=-2, dim2=-1).to(f.dtype).unsqueeze(-2)  # [*B|1, 1, D]
+        r = self.observation.scale().to(f.dtype).expand(self.observation.obs_dim) ** 2
+        z = observation.to(f.dtype).unsqueeze(-2)                                                  # [*B, 1, D]
+        seen = torch.isfinite(z)
+        total = q + r
+        gain = torch.where(seen, q / total, torch.zeros_like(total))
+        residual = z - f
+        mean = f + gain * torch.where(seen, residual, torch.zeros_like(residual))
+        sigma = torch.where(seen, q * r / total, q).sqrt()
+        moved = mean + sigma * randn_like_layout(mean, generator)
+        log_w = (-0.5 * residual.square() / total - 0.5 * (LOG_2PI + total.log())).sum(-1)
+        return moved, log_w

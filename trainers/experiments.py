@@ -232,34 +232,58 @@ def qtable_sweep_units(out: Path | str, seeds: list[int] | None = None, filters:
 
 
 # ---- neat experiments
-NEAT_ARMS = {"none": ["--filter", "none"], "pf": ["--filter", "pf"], "pose": ["--filter", "pf", "--pf-model", "pose"]}
+NEAT_ARMS = {"none": ["--filter", "none"], "oracle": ["--filter", "oracle"],
+             "dead-reckoning": ["--filter", "dead-reckoning"], "pf": ["--filter", "pf"],
+             "pose": ["--filter", "pf", "--pf-model", "pose"], "kf": ["--filter", "kf"]}
 
 
 def neat_sweep_units(out: Path | str, seeds: list[int] | None = None, levels: list[list[float]] | None = None,
-                     filters: list[str] | None = None, flags: list[str] = ()) -> list[Unit]:
-    """NEAT with and without a filter over noise levels (the paper's NEAT figures): one unit per
-    ``(angle deg, distance px)`` level and arm, ``out/<arm>-a<angle>-d<distance>``, each the seeds side by side
-    in one batched env, ``python -m trainers.neat <arm> --angle-noise A --distance-noise D --seeds S1 S2 ...
-    <flags>``, each seed's run in ``seed-<k>/`` (equal to its ``--seed k`` run; its winner re-tested at the
-    training noise and at the higher re-test noise). Arms (``NEAT_ARMS``): ``none``, ``pf`` (the filter of
-    ``configs/neat.yaml``, one per radar) and ``pose`` (Monte Carlo localisation). Defaults: ``sweep`` in
-    ``configs/neat.yaml``."""
+                     filters: list[str] | None = None, flags: list[str] = (), cars: dict | None = None,
+                     tracks: list[str] | None = None) -> list[Unit]:
+    """NEAT with and without a filter over noise levels (the paper's NEAT figures), car settings and tracks: one
+    unit per track, car setting, ``(angle deg, distance px)`` level and arm, ``out/<arm>-a<angle>-d<distance>``
+    (then ``-<car>`` for a car other than ``deterministic`` and ``-<track>`` for a track other than
+    ``default``), each the seeds side by side in one batched env, ``python -m trainers.neat <arm> --angle-noise
+    A --distance-noise D --seeds S1 S2 ... <car flags> --track T <flags>``, each seed's run in ``seed-<k>/``
+    (equal to its ``--seed k`` run; its winner re-tested at the training noise and at the higher re-test
+    noise). Arms (``NEAT_ARMS``): ``none``, the controls ``oracle`` (true readings) and ``dead-reckoning`` (the
+    pose filter without its measurement update), ``pf`` (one filter per radar), ``pose`` (Monte Carlo
+    localisation) and ``kf`` (one Kalman filter per radar). ``cars``: a name per car setting and its flags
+    (``deterministic``: none, the paper's car). Defaults: ``sweep`` in ``configs/neat.yaml``."""
     import configs
 
     grid = configs.load("neat")["sweep"]
     seeds = list(grid["seeds"] if seeds is None else seeds)
+    cars = grid["cars"] if cars is None else cars
     units = []
-    for a, d in levels or grid["noise_levels"]:
-        for f in filters or grid["filters"]:
-            if f not in NEAT_ARMS:
-                raise ValueError(f"NEAT arm must be one of {sorted(NEAT_ARMS)}, got {f!r}")
-            tag = f"{f}-a{a:g}-d{d:g}"
-            argv = [*NEAT_ARMS[f], "--angle-noise", str(a), "--distance-noise", str(d),
-                    "--seeds", *map(str, seeds), "--quiet", "--no-plots", *flags]
-            units.append(Unit(f"neat/{tag}", "neat", argv, Path(out) / tag,
-                              {"stage": "neat", "level": f"{a:g}/{d:g}", "angle_noise": a, "distance_noise": d,
-                               "filter": f}, seeds=seeds))
+    for track in tracks or grid["tracks"]:
+        for car, car_flags in cars.items():
+            for a, d in levels or grid["noise_levels"]:
+                for f in filters or grid["filters"]:
+                    if f not in NEAT_ARMS:
+                        raise ValueError(f"NEAT arm must be one of {sorted(NEAT_ARMS)}, got {f!r}")
+                    tag = f"{f}-a{a:g}-d{d:g}" + _setting_suffix({"car": car, "track": str(track)})
+                    argv = [*NEAT_ARMS[f], "--angle-noise", str(a), "--distance-noise", str(d),
+                            "--seeds", *map(str, seeds), "--quiet", "--no-plots", *flag_words(car_flags or {}),
+                            "--track", str(track), *flags]
+                    units.append(Unit(f"neat/{tag}", "neat", argv, Path(out) / tag,
+                                      {"stage": "neat", "level": f"{a:g}/{d:g}", "angle_noise": a,
+                                       "distance_noise": d, "filter": f, "car": car, "track": str(track)},
+                                      seeds=seeds))
     return units
+
+
+def _setting_suffix(meta: dict) -> str:
+    return (("" if meta["car"] == "deterministic" else f"-{meta['car']}")
+            + ("" if meta["track"] == "default" else f"-{Path(meta['track']).stem}"))
+
+
+def flag_words(flags: dict) -> list[str]:
+    """``{"--episodes": 3000, "--filters": ["a", "b"], "--no-plots": []}`` as command-line words."""
+    words = []
+    for flag, value in flags.items():
+        words += [flag, *map(str, value)] if isinstance(value, list) else [flag, str(value)]
+    return words
 
 
 def neat_sweep_table(units: list[Unit], results: dict[str, dict] | None = None) -> list[dict]:
@@ -272,14 +296,17 @@ def neat_sweep_table(units: list[Unit], results: dict[str, dict] | None = None) 
     def mean_ci(values):  # an interval over one run is None
         return json_ready(_mean_ci(values))
 
+    def key(meta):
+        return meta["track"], meta["car"], meta["level"], meta["filter"]
+
     groups: dict[tuple, dict] = {}
     for u in units:
-        key = (u.meta["level"], u.meta["filter"])
-        groups.setdefault(key, {"level": key[0], "filter": key[1], "angle_noise": u.meta["angle_noise"],
-                                "distance_noise": u.meta["distance_noise"], "metrics": [],
-                                "failed": 0})["failed"] += len(u.runs())
+        groups.setdefault(key(u.meta), {"track": u.meta["track"], "car": u.meta["car"], "level": u.meta["level"],
+                                        "filter": u.meta["filter"], "angle_noise": u.meta["angle_noise"],
+                                        "distance_noise": u.meta["distance_noise"], "metrics": [],
+                                        "failed": 0})["failed"] += len(u.runs())
     for meta, path in finished_runs(units, results):
-        group = groups[(meta["level"], meta["filter"])]
+        group = groups[key(meta)]
         group["metrics"].append(RunDir(path).read_json(METRICS))
         group["failed"] -= 1
     rows = []
@@ -296,25 +323,28 @@ def neat_sweep_table(units: list[Unit], results: dict[str, dict] | None = None) 
 
 def neat_sweep(out: Path | str, seeds: list[int] | None = None, levels: list[list[float]] | None = None,
                filters: list[str] | None = None, flags: list[str] = (), workers: int = 0, address: str | None = None,
-               progress: bool = True) -> dict:
+               progress: bool = True, cars: dict | None = None, tracks: list[str] | None = None) -> dict:
     """Run :func:`neat_sweep_units` (finished units reused), then write ``out/sweep.json`` (the units' status and
-    :func:`neat_sweep_table`), a fitness figure per level (``fitness-a<A>-d<D>.png``) and ``retest.png``."""
+    :func:`neat_sweep_table`), a fitness figure per track, car setting and level
+    (``fitness-a<A>-d<D>[-<car>][-<track>].png``) and a ``retest[-<car>][-<track>].png`` per track and car."""
     from trainers import plots
     from trainers.rundir import write_json
 
-    units = neat_sweep_units(out, seeds, levels, filters, flags)
+    units = neat_sweep_units(out, seeds, levels, filters, flags, cars, tracks)
     results = run_units(units, workers=workers, address=address, progress=progress)
     table = neat_sweep_table(units, results)
     done = finished_runs(units, results)
-    by_level: dict[str, dict[str, list[Path]]] = {}
+    setting: dict[tuple, dict[str, dict[str, list[Path]]]] = {}  # (track, car) -> level -> arm -> runs
     for meta, path in done:
-        by_level.setdefault(meta["level"], {}).setdefault(meta["filter"], []).append(path)
-    for meta in {meta["level"]: meta for meta, _ in done}.values():
-        a, d = meta["angle_noise"], meta["distance_noise"]
-        plots.neat_fitness(by_level[meta["level"]], Path(out) / f"fitness-a{a:g}-d{d:g}.png",
-                           title=f"NEAT with and without the filter, noise {a:g} deg / {d:g} px")
-    if by_level:
-        plots.neat_retest(by_level, Path(out) / "retest.png")
+        levels_ = setting.setdefault((meta["track"], meta["car"]), {})
+        levels_.setdefault(meta["level"], {}).setdefault(meta["filter"], []).append(path)
+    for meta in {(m["track"], m["car"], m["level"]): m for m, _ in done}.values():
+        a, d, suffix = meta["angle_noise"], meta["distance_noise"], _setting_suffix(meta)
+        plots.neat_fitness(setting[(meta["track"], meta["car"])][meta["level"]],
+                           Path(out) / f"fitness-a{a:g}-d{d:g}{suffix}.png",
+                           title=f"NEAT by input, noise {a:g} deg / {d:g} px, {meta['car']} car, track {meta['track']}")
+    for (track, car), by_level in setting.items():
+        plots.neat_retest(by_level, Path(out) / f"retest{_setting_suffix({'track': track, 'car': car})}.png")
     summary = {"units": {n: {k: r[k] for k in ("status", "error", "wall_s")} for n, r in results.items()},
                "table": table}
     write_json(Path(out) / "sweep.json", summary)

@@ -33,7 +33,6 @@ and more ``--seeds`` add runs). The variant arms run ``trainers.neat`` with thei
 
 from __future__ import annotations
 
-import contextlib
 import math
 import sys
 from dataclasses import dataclass
@@ -197,13 +196,12 @@ class PassRaw(Transform):
         return self._gate(tensordict_reset)
 
 
-def source_env(source: Source, batch: int, angle_noise: float, distance_noise: float, max_steps=None,
-               track="default", device="cpu"):
-    """A ``CarEnv`` of ``batch`` cars whose ``observation`` is ``source``'s (the raw reading under ``measurement``)."""
+def source_env(source: Source, batch: int, angle_noise: float = 0.0, distance_noise: float = 0.0, **car_kwargs):
+    """A ``CarEnv`` of ``batch`` cars (``car_kwargs``: its other constructor arguments) whose ``observation`` is
+    ``source``'s (the raw reading under ``measurement``)."""
     from torchpf.transforms import KalmanFilterTransform, ParticleFilterTransform
 
-    env = CarEnv(batch_size=[batch], track=track, angle_noise=angle_noise, distance_noise=distance_noise,
-                 max_steps=max_steps, device=device)
+    env = CarEnv(batch_size=[batch], angle_noise=angle_noise, distance_noise=distance_noise, **car_kwargs)
     if source.filter == "none":
         return env
     model = build_model(source, env)
@@ -417,23 +415,6 @@ def neat_units(out: Path, arms, seeds, settings: dict) -> list[Unit]:
     return units
 
 
-@contextlib.contextmanager
-def neat_inputs(source: Source):
-    """While inside: ``trainers.neat`` builds its envs (``trainers.neat_batch.make_env``) with ``source``'s input."""
-    from trainers import neat_batch
-
-    original = neat_batch.make_env
-
-    def make_env(batch_size, filter_name, track, angle_noise, distance_noise, max_steps, pf_model, device):
-        return source_env(source, batch_size, angle_noise, distance_noise, max_steps, track, device)
-
-    neat_batch.make_env = make_env
-    try:
-        yield
-    finally:
-        neat_batch.make_env = original
-
-
 def neat_unit(argv: list[str]) -> dict:
     """``neat-unit --source NAME <trainers.neat flags>``, or ``--resume DIR`` of such a run: ``trainers.neat``
     with ``NAME``'s input (recorded in ``DIR/source.json``)."""
@@ -449,8 +430,8 @@ def neat_unit(argv: list[str]) -> dict:
         write_json(out / SOURCE_FILE, {"source": name})
     else:
         name, rest = read_json(Path(argv[1]) / SOURCE_FILE)["source"], argv
-    with neat_inputs(SOURCES[name]):
-        return neat_trainer.main(rest)
+    source = SOURCES[name]
+    return neat_trainer.main(rest, make_env=lambda _arm, batch_size, **car: source_env(source, batch_size, **car))
 
 
 def load_winners(units: list[Unit]):

@@ -35,6 +35,7 @@ Run directory: ``config.json``, ``neat.ini`` (the neat-python config used), ``ch
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 import time
@@ -44,6 +45,7 @@ import numpy as np
 import torch
 
 import configs
+from envs.car_arms import car_env
 from trainers import cli, neat_batch, neat_state, plots, rundir
 from trainers.feed_forward import network_to_dict
 from trainers.neat_batch import MUTABLE, SeedRun
@@ -52,9 +54,11 @@ from trainers.rundir import CONFIG, METRICS, RunDir, RunError
 
 PROG = "python -m trainers.neat"
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
+CAR = ("heading_noise", "speed_noise", "start_spread", "start_heading_spread", "filter_map_shift",
+       "filter_map_blur")  # the car's settings that make it differ from the filters' model (all 0: the paper's car)
 EXPERIMENT = ("neat_config", "filter", "pf_model", "track", "angle_noise", "distance_noise", "max_steps",
               "generations", "episodes_per_genome", "pop_size", "retest_angle_noise", "retest_distance_noise",
-              "retest_episodes", "seed", "device", "dtype")
+              "retest_episodes", "seed", "device", "dtype", *CAR)
 MAX_GENERATIONS = configs.load("neat")["max_generations"]  # the paper's upper bound
 
 
@@ -62,8 +66,9 @@ def defaults() -> dict:
     """The flags' defaults: ``configs/neat.yaml`` and its task config."""
     d = {k: v for k, v in configs.load("neat").items() if k not in {"task", "max_generations", "sweep"}}
     task = configs.load(configs.load("neat")["task"])
+    car = task["actuation"] | task["random_start"] | {f"filter_map_{k}": v for k, v in task["filter_map"].items()}
     return d | {"angle_noise": float(task["noise"]["angle_noise"]), "max_steps": int(task["car"]["max_steps"]),
-                "distance_noise": float(task["noise"]["distance_noise"]), "pop_size": None}
+                "distance_noise": float(task["noise"]["distance_noise"]), "pop_size": None} | {k: car[k] for k in CAR}
 
 
 def config_words(user: dict | None) -> list[str]:
@@ -78,12 +83,28 @@ def build_parser(d: dict) -> cli.OneLineParser:
     p = cli.OneLineParser(prog=PROG, description=__doc__.split("\n\n")[0])
     p.add_argument("--config", type=cli.yaml_file, help="YAML file of flag values (keys as in configs/neat.yaml)")
     p.add_argument("--neat-config", default=d["neat_config"], help="neat-python config: a name in configs/ or a path")
-    p.add_argument("--filter", choices=["none", "pf"], default=d["filter"], help="raw readings or the particle filter")
-    p.add_argument("--pf-model", choices=["radar", "pose"], default=d["pf_model"], help="the filter's model")
+    p.add_argument("--filter", choices=["none", "oracle", "dead-reckoning", "pf", "kf"], default=d["filter"],
+                   help="the net's inputs: raw readings, the true ones (the upper bound), dead reckoning from the "
+                        "start (the pose filter without its measurement update), the particle filter of --pf-model, "
+                        "or the per-radar Kalman filter")
+    p.add_argument("--pf-model", choices=["radar", "pose"], default=d["pf_model"],
+                   help="the particle filter's model: one filter per radar, or the pose on the map")
     p.add_argument("--track", default=d["track"], help="a built-in track name or a PNG map")
     p.add_argument("--angle-noise", type=cli.non_negative_float, default=d["angle_noise"], help="deg")
     p.add_argument("--distance-noise", type=cli.non_negative_float, default=d["distance_noise"], help="px")
     p.add_argument("--max-steps", type=cli.positive_int, default=d["max_steps"], help="per episode")
+    p.add_argument("--heading-noise", type=cli.non_negative_float, default=d["heading_noise"],
+                   help="deg per step on the car's heading, unseen by any filter")
+    p.add_argument("--speed-noise", type=cli.non_negative_float, default=d["speed_noise"],
+                   help="px per step on the distance the car moves, unseen by any filter")
+    p.add_argument("--start-spread", type=cli.non_negative_float, default=d["start_spread"],
+                   help="px, sigma of each episode's start x and y about the nominal start")
+    p.add_argument("--start-heading-spread", type=cli.non_negative_float, default=d["start_heading_spread"],
+                   help="deg, sigma of each episode's start heading")
+    p.add_argument("--filter-map-shift", type=int, nargs=2, default=list(d["filter_map_shift"]),
+                   metavar=("DX", "DY"), help="px: the pose filters' map is the track shifted by this")
+    p.add_argument("--filter-map-blur", type=cli.non_negative_float, default=d["filter_map_blur"],
+                   help="px: the pose filters' map is the track blurred by this")
     p.add_argument("--generations", type=cli.positive_int, default=d["generations"], help=f"at most {MAX_GENERATIONS}")
     p.add_argument("--episodes-per-genome", type=cli.positive_int, default=d["episodes_per_genome"],
                    help="a genome's fitness is its mean return over these")
@@ -170,8 +191,17 @@ def new_run_dirs(args, seeds: list[int]) -> list[Path]:
     return dirs
 
 
-def main(argv: list[str] | None = None) -> dict:
-    """One run (``--seed``): its metrics. Several (``--seeds``): ``{seed: metrics}``."""
+def arm(args) -> str:
+    """The arm of ``envs.car_arms`` the flags name: ``--filter``; ``pf`` with ``--pf-model pose`` is ``pose``."""
+    return "pose" if args.filter == "pf" and args.pf_model == "pose" else args.filter
+
+
+def main(argv: list[str] | None = None, make_env=None) -> dict:
+    """One run (``--seed``): its metrics. Several (``--seeds``): ``{seed: metrics}``.
+
+    ``make_env(arm, batch_size, **car_kwargs)``: the env the genomes drive in (default
+    ``envs.car_arms.car_env``); a study passes its own to evaluate another input.
+    """
     # 1. Arguments: defaults from configs/ (or the run being resumed); every check before anything is written.
     argv = sys.argv[1:] if argv is None else list(argv)
     pre = cli.OneLineParser(prog=PROG, add_help=False)
@@ -203,9 +233,15 @@ def main(argv: list[str] | None = None) -> dict:
             cli.fail(PROG, f"--generations {args.generations}: expected at most {MAX_GENERATIONS} (the paper's bound)")
         if args.pop_size is not None and args.pop_size < 2:
             cli.fail(PROG, f"--pop-size {args.pop_size}: expected at least 2")
-        env_args = (args.filter, args.track, args.angle_noise, args.distance_noise, args.episodes_per_genome,
-                    args.max_steps, cfg["input_scale"], args.pf_model, args.device, DTYPES[args.dtype])
-        evaluator = neat_batch.Evaluator(*env_args)
+        def evaluator_at(angle_noise, distance_noise):  # the arm's env at a noise level, for batches of cars
+            car = {k: getattr(args, k) for k in CAR} | {"filter_map_shift": tuple(args.filter_map_shift)}
+            factory = functools.partial(make_env or car_env, arm(args), track=args.track, angle_noise=angle_noise,
+                                        distance_noise=distance_noise, max_steps=args.max_steps, device=args.device,
+                                        **car)
+            return neat_batch.Evaluator(factory, args.episodes_per_genome, args.max_steps, cfg["input_scale"],
+                                        args.device, DTYPES[args.dtype])
+
+        evaluator = evaluator_at(args.angle_noise, args.distance_noise)
         evaluator.env(1)  # a bad --track fails here, before the run directory is touched
         # 2. The run directories: new ones (refusing another run's unless --overwrite), or the saved state.
         labels = [f"seed {k:>{len(str(max(seeds)))}}  " if args.seeds is not None or several else "" for k in seeds]
@@ -233,13 +269,13 @@ def main(argv: list[str] | None = None) -> dict:
     # 4. The winners, side by side: re-tested at the training and the higher noise; their trajectories; the files.
     winners = [[r.population.best_genome] for r in runs]
     draws = [[r.draw_seed() for _ in range(3)] for r in runs]  # in the order a run of one seed draws them
-    higher_noise = neat_batch.Evaluator(*env_args[:2], args.retest_angle_noise, args.retest_distance_noise,
-                                        *env_args[4:])
+    higher_noise = evaluator_at(args.retest_angle_noise, args.retest_distance_noise)
     config = runs[0].population.config
     trained = evaluator.returns(winners, config, [s[0] for s in draws], episodes=args.retest_episodes)
     higher = higher_noise.returns(winners, config, [s[1] for s in draws], episodes=args.retest_episodes)
     drives = evaluator.returns(winners, config, [s[2] for s in draws], episodes=1, record_pose=True)
-    metrics = {r.seed: finish(r, args, wall, (trained[i][0], evaluator), (higher[i][0], higher_noise), drives[i])
+    metrics = {r.seed: finish(r, args, wall, (trained[i][0], (args.angle_noise, args.distance_noise)),
+                              (higher[i][0], (args.retest_angle_noise, args.retest_distance_noise)), drives[i])
                for i, r in enumerate(runs)}
     share.close()
     return metrics if args.seeds is not None or several else metrics[runs[0].seed]
@@ -260,8 +296,8 @@ def finish(r: SeedRun, args, wall: float, trained, higher, drive) -> dict:
         plots.neat_fitness({args.filter: [run.path]}, run.file("fitness.png"), title=f"NEAT, {args.filter}, {noise}")
         plots.neat_trajectory(run.path, run.file("trajectory.png"))
 
-    def summary(returns, ev):
-        r, (angle, distance) = returns.reshape(-1), ev.env_args[2:4]
+    def summary(returns, noise):
+        r, (angle, distance) = returns.reshape(-1), noise
         return {"angle_noise": angle, "distance_noise": distance, "episodes": r.numel(), "mean": float(r.mean()),
                 "std": float(r.std(unbiased=False)), "returns": r.tolist()}
 

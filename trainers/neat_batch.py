@@ -33,24 +33,6 @@ from trainers.rundir import RunDir, RunError
 MUTABLE = ("generations",)  # the config key a resumed run may change (to be extended)
 
 
-def make_env(batch_size, filter_name, track, angle_noise, distance_noise, max_steps, pf_model, device):
-    """``CarEnv`` of batch ``[batch_size]``, wrapped in a ``ParticleFilterTransform`` when ``filter_name == "pf"``."""
-    from envs.car import CarEnv
-
-    env = CarEnv(batch_size=[batch_size], track=track, angle_noise=angle_noise, distance_noise=distance_noise,
-                 max_steps=max_steps, device=device)
-    if filter_name == "none":
-        return env
-    if filter_name != "pf":
-        raise ValueError(f"filter must be 'none' or 'pf', got {filter_name!r}")
-    from torchrl.envs import TransformedEnv
-
-    from torchpf.transforms import ParticleFilterTransform
-
-    model = env.state_space_model(kind=pf_model)
-    return TransformedEnv(env, ParticleFilterTransform(model=model, num_particles=model.num_particles))
-
-
 def seed_env(env, seed: int) -> None:
     """Seed the env's noise with ``seed`` and the particle filter's own generator, if any, with ``seed + 1``."""
     from torchpf.transforms import seed_filters
@@ -112,11 +94,14 @@ def rollout(policy, env, num_policies, episodes, input_scale, max_steps, record_
 
 
 class Evaluator:
-    """The genomes of one or more seeds driven side by side in one batched env (one env per batch size, kept)."""
+    """The genomes of one or more seeds driven side by side in one batched env (one env per batch size, kept).
 
-    def __init__(self, filter_name, track, angle_noise, distance_noise, episodes, max_steps, input_scale,
-                 pf_model="radar", device="cpu", dtype=torch.float64):
-        self.env_args = (filter_name, track, angle_noise, distance_noise, max_steps, pf_model, device)
+    ``make_env(batch_size)`` builds that env: a ``CarEnv``, raw or with the transform of the arm evaluated
+    (``envs.car_arms.car_env`` with everything but the batch size bound).
+    """
+
+    def __init__(self, make_env, episodes, max_steps, input_scale, device="cpu", dtype=torch.float64):
+        self.make_env = make_env  # batch size -> the env (raw, or with the arm's transform)
         self.env_steps = []  # per seed of the last rollout: the steps of its longest episode (a run alone's steps)
         self.episodes, self.max_steps, self.input_scale = episodes, max_steps, input_scale
         self.device, self.dtype = device, dtype
@@ -124,7 +109,7 @@ class Evaluator:
 
     def env(self, batch_size):
         if batch_size not in self._envs:
-            self._envs[batch_size] = make_env(batch_size, *self.env_args)
+            self._envs[batch_size] = self.make_env(batch_size)
         return self._envs[batch_size]
 
     def returns(self, groups, config, seeds, episodes=None, record_pose=False) -> list[tuple]:

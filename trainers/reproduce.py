@@ -42,23 +42,16 @@ def load_scales() -> tuple[list[str], dict]:
     return cfg["stages"], cfg["scales"]
 
 
-def flag_words(flags: dict) -> list[str]:
-    """``{"--episodes": 3000, "--filters": ["a", "b"], "--no-plots": []}`` as command-line words."""
-    words = []
-    for flag, value in flags.items():
-        words += [flag, *map(str, value)] if isinstance(value, list) else [flag, str(value)]
-    return words
-
-
 def stage_units(stage: str, out: Path, settings: dict, seeds: list[int] | None) -> list:
     """The units of one stage at one scale (``settings``: its ``filters``, ``flags`` and, for NEAT, ``levels``)."""
-    flags, filters, folder = flag_words(settings.get("flags") or {}), settings.get("filters"), out / stage
+    flags, filters, folder = experiments.flag_words(settings.get("flags") or {}), settings.get("filters"), out / stage
     if stage == "qtable":
         units = experiments.qtable_compare_units(folder, seeds, filters, flags)
     elif stage == "sweep":
         units = experiments.qtable_sweep_units(folder, seeds, filters, flags)
     elif stage == "neat":
-        units = experiments.neat_sweep_units(folder, seeds, settings.get("levels"), filters, flags)
+        units = experiments.neat_sweep_units(folder, seeds, settings.get("levels"), filters, flags,
+                                             settings.get("cars"), settings.get("tracks"))
     else:
         units = experiments.dqn_compare_units(folder, seeds, filters, flags)
     for u in units:
