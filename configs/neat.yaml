@@ -33,5 +33,5 @@ sweep:
   cars:
     deterministic: {}
     actuation: {--heading-noise: 1.0, --speed-noise: 1.0, --start-spread: 10.0, --start-heading-spread: 3.0}
-  tracks: [default]
+  tracks: [default, tutorial]   # the procedural track, and envs/maps/tutorial.png (a map drawn as users draw them)
   seeds: [0, 1, 2]

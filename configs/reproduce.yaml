@@ -36,6 +36,8 @@ scales:
               --checkpoint-every: 1000}
     neat:
       seeds: 1
+      levels: [[20, 50]]
+      tracks: [default]
       flags: {--generations: 5, --pop-size: 12, --episodes-per-genome: 1, --max-steps: 300, --retest-episodes: 5}
     dqn:
       seeds: 1
@@ -59,6 +61,7 @@ scales:
       levels: [[20, 50]]
       filters: [none, dead-reckoning, pf, pose]
       cars: {deterministic: {}, actuation: {--heading-noise: 1.0, --start-spread: 10.0}}
+      tracks: [default]
       flags: {--generations: 2, --pop-size: 6, --episodes-per-genome: 1, --max-steps: 25, --retest-episodes: 2}
     dqn:
       seeds: 1

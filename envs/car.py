@@ -116,6 +116,7 @@ from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from envs import maps
 from envs.grid import as_batch_size, read_state
 from envs.tracks import Track, constant
 from envs.tracks import _cfg as _track_cfg
@@ -160,7 +161,8 @@ def _shift(name: str, value) -> tuple[int, int]:
 
 
 def resolve_track(track, start=None, start_heading=None) -> Track:
-    """``"default"``, a built-in name, a :class:`Track` or a map image path -> a :class:`Track`.
+    """``"default"``, a built-in name, a shipped map's name (:mod:`envs.maps`: ``"tutorial"``), a :class:`Track`
+    or a map image path -> a :class:`Track`.
 
     A map image is built with its progress measured from ``start`` / ``start_heading`` (the car's centre in
     px, deg; default the config's ``map.start``, the tutorial's), see :meth:`Track.from_png`; a built-in or
@@ -175,10 +177,12 @@ def resolve_track(track, start=None, start_heading=None) -> Track:
             name = cfg["track"]["default"]
         if name in cfg["track"]["shapes"]:
             return Track.builtin(name)
+        if name in maps.NAMES:
+            return Track.from_png(maps.path(name), start=start, start_heading=start_heading)
         if Path(name).suffix.lower() == ".png" or Path(name).is_file():
             return Track.from_png(name, start=start, start_heading=start_heading)
-        raise ValueError(f"track must be 'default', a built-in name {sorted(cfg['track']['shapes'])}, "
-                         f"a Track or a PNG path; got {track!r}")
+        raise ValueError(f"track must be 'default', a built-in name {sorted(cfg['track']['shapes'])}, a shipped "
+                         f"map {list(maps.NAMES)}, a Track or a PNG path; got {track!r}")
     raise ValueError(f"track must be 'default', a built-in name, a Track or a PNG path; got {track!r}")
 
 

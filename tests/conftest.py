@@ -62,6 +62,17 @@ def simulate_radar_track(steps, batch, generator, start=(6.0, 6.0)):
     return model, torch.stack(xs), torch.stack(zs)
 
 
+@pytest.fixture(scope="module")
+def track_cache_in_tmp(tmp_path_factory):
+    """The PNG maps a test module builds are cached in a fresh folder of its own, never in the user's cache
+    (a module takes it with ``pytestmark = pytest.mark.usefixtures("track_cache_in_tmp")``)."""
+    import envs.tracks as tracks
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(tracks._cfg()["map"], "cache_dir", str(tmp_path_factory.mktemp("track-cache")))
+        yield
+
+
 @pytest.fixture
 def random_walk():
     return build_random_walk

@@ -119,3 +119,57 @@ def test_prior_moments_start_the_filter(random_walk):
     assert mean.shape == (3, 2, 2) and cov.shape == (3, 2, 2, 2)
     state = KalmanFilter(model).init((3, 2))
     assert torch.equal(state.mean, mean) and torch.equal(state.cov, cov)
+
+
+# ---- the gate, failed controls and dtypes ---------------------------------------------------------------
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_kalman_gate_skips_an_outlier_reading_counts_it_and_stays_finite(random_walk, dtype):
+    kf = KalmanFilter(random_walk(dtype=dtype))
+    state = kf.init((3,), observation=torch.zeros(3, 2, dtype=dtype))
+    before = kf.predict(state)
+    z = torch.tensor([[0.01, 0.0], [1e30, 0.0], [0.0, 0.7]], dtype=dtype)  # 0.7: 7.4 sigma of S
+    after = kf.update(before, z)
+    assert after.collapses.tolist() == [0, 1, 1]
+    assert torch.isfinite(after.mean).all() and torch.isfinite(after.log_evidence).all()
+    assert torch.equal(after.mean[1:], before.mean[1:]) and torch.equal(after.log_evidence[1:], before.log_evidence[1:])
+    ungated = KalmanFilter(random_walk(dtype=dtype), gate=None).update(before, z)
+    assert ungated.collapses[2] == 0 and ungated.mean[2, 1] > 0.1  # without the gate the 7.4-sigma reading is taken
+
+
+def test_kalman_non_finite_control_keeps_the_row_and_counts_a_collapse(random_walk):
+    kf = KalmanFilter(random_walk(dtype=torch.float64))
+    state = kf.init((2,), observation=torch.zeros(2, 2, dtype=torch.float64))
+    control = torch.tensor([[0.1, 0.0], [float("nan"), 0.0]], dtype=torch.float64)
+    after = kf.step(state, torch.zeros(2, 2, dtype=torch.float64), control)
+    assert after.collapses.tolist() == [0, 1] and torch.isfinite(after.mean).all()
+    assert torch.equal(after.mean[1], kf.update(state, torch.zeros(2, 2, dtype=torch.float64)).mean[1])
+
+
+def test_kalman_promotes_a_control_of_another_dtype(random_walk):
+    kf = KalmanFilter(random_walk())                          # float32
+    state = kf.init((2,), observation=torch.zeros(2, 2))
+    after = kf.step(state, torch.zeros(2, 2), torch.ones(2, 2, dtype=torch.float64))
+    assert after.mean.dtype == torch.float32 and torch.isfinite(after.mean).all()
+
+
+@pytest.mark.parametrize("gate", [0.0, -1.0, float("nan"), True, "7"])
+def test_kalman_bad_gate_is_refused_by_value(random_walk, gate):
+    with pytest.raises(ValueError, match="gate"):
+        KalmanFilter(random_walk(), gate=gate)
+
+
+def test_kalman_restarts_from_a_reading_prior_where_a_reading_fails_the_gate():
+    # the car's per-radar model: its prior is drawn around a reading, so a wall that appears 200 px off the
+    # prediction restarts that radar's filter at the reading instead of being ignored until the gate opens
+    from envs.car import FASTER, CarEnv
+
+    env = CarEnv(batch_size=[1], seed=0)
+    model = env.state_space_model("radar")
+    kf = KalmanFilter(model)
+    td = env.reset()
+    state = kf.init((1, 5), observation=model.measurement(td))
+    td["action"] = torch.tensor([FASTER])
+    reading = td["observation"].clone()
+    reading[0, 0] = reading[0, 0] + 200.0
+    after = kf.step(state, reading.unsqueeze(-1), model.control(td))
+    assert after.collapses[0, 0] == 1 and float(after.mean[0, 0, 0]) == pytest.approx(float(reading[0, 0]))

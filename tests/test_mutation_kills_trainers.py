@@ -82,11 +82,11 @@ def test_sliding_mean_windows_at_the_boundaries():
             stats.sliding_mean([1.0, 2.0], w)
 
 
-PHASE_KEYS = ("n", "mean", "variance", "std", "cv", "cv_meaningful", "min", "max")
+PHASE_KEYS = ("n", "mean", "variance", "std", "cv", "cv_meaningful", "n_eff", "min", "max")
 
 
-def phase(n, mean, std, cv, meaningful, lo, hi) -> dict:
-    return dict(zip(PHASE_KEYS, (n, mean, std**2, std, cv, meaningful, lo, hi)))
+def phase(n, mean, std, cv, meaningful, lo, hi, n_eff=None) -> dict:
+    return dict(zip(PHASE_KEYS, (n, mean, std**2, std, cv, meaningful, float(n) if n_eff is None else n_eff, lo, hi)))
 
 
 def test_phase_stats_every_branch_exactly():
@@ -104,6 +104,39 @@ def test_phase_stats_meaningful_exactly_at_zero_tol_standard_errors():
     assert stats.phase_stats([0.0, 2.0, 0.0, 2.0], zero_tol=2.0000001)["cv_meaningful"] is False
     # a large spread around a small mean: 1 < 2 * 11 / sqrt(2), not meaningful (however it is scaled)
     assert stats.phase_stats([-10.0, 12.0], zero_tol=2.0)["cv_meaningful"] is False
+
+
+def test_sliding_mean_n_eff_by_hand():
+    """n / (1 + 2 sum_{k < min(n, w)} (1 - k / n)(1 - k / w)): 4 values of a window of 2, 4 / (1 + 2 * 3/4 * 1/2);
+    3 values of a window of 5, 3 / (1 + 2 * (2/3 * 4/5 + 1/3 * 3/5))."""
+    assert stats.sliding_mean_n_eff(4, 2) == pytest.approx(4 / 1.75, rel=1e-12)
+    assert stats.sliding_mean_n_eff(3, 5) == pytest.approx(3 / (1 + 2 * (2 / 3 * 4 / 5 + 1 / 3 * 3 / 5)), rel=1e-12)
+    assert stats.sliding_mean_n_eff(7, 1) == 7.0 and stats.sliding_mean_n_eff(1, 9) == 1.0
+    assert stats.sliding_mean_n_eff(0, 3) == 0.0 and stats.sliding_mean_n_eff(-2, 3) == 0.0
+    for w in (0, -1):
+        with pytest.raises(ValueError, match=re.escape(f"window must be > 0, got {w!r}")):
+            stats.sliding_mean_n_eff(5, w)
+
+
+def test_phase_stats_of_a_sliding_mean_exactly_at_zero_tol_standard_errors():
+    """[0, 2, 0, 2] as a sliding mean of window 2: mean 1, std 1, n_eff 4 / 1.75, so |mean| is sqrt(n_eff)
+    standard errors: meaningful at that zero_tol, not just above it (as raw values: 2 standard errors)."""
+    x, n_eff = [0.0, 2.0, 0.0, 2.0], 4 / 1.75
+    same(stats.phase_stats(x, zero_tol=2.0, window=2), phase(4, 1.0, 1.0, 1.0, False, 0.0, 2.0, n_eff))
+    assert stats.phase_stats(x, zero_tol=math.sqrt(n_eff) * (1 - 1e-9), window=2)["cv_meaningful"] is True
+    assert stats.phase_stats(x, zero_tol=math.sqrt(n_eff) * (1 + 1e-9), window=2)["cv_meaningful"] is False
+    same(stats.phase_stats([], 2.0, window=3), phase(0, NAN, NAN, NAN, False, NAN, NAN, 0.0))
+
+
+def test_cv_meaningful_every_branch():
+    assert stats.cv_meaningful(1.0, 1.0, 4, 2.0) is True  # exactly 2 standard errors counts
+    assert stats.cv_meaningful(-1.0, 1.0, 4, 2.0) is True  # |mean|
+    assert stats.cv_meaningful(1.0, 1.0, 4, 2.0 + 1e-9) is False
+    assert stats.cv_meaningful(1.0, 0.0, 1, 2.0) is True  # no spread: any nonzero mean
+    for mean, std, n in ((0.0, 0.0, 4), (1.0, 1.0, 0), (NAN, 1.0, 4), (1.0, NAN, 4), (INF, 1.0, 4)):
+        assert stats.cv_meaningful(mean, std, n, 2.0) is False, (mean, std, n)
+    assert stats.cv_meaningful(1.0, 1.0, 4, 1.5, window=2) is True  # sqrt(n_eff) = sqrt(4 / 1.75) = 1.512
+    assert stats.cv_meaningful(1.0, 1.0, 4, 1.52, window=2) is False
 
 
 # ---- differences ----------------------------------------------------------------------------
@@ -205,66 +238,180 @@ def test_proportion_difference_of_two_certain_arms(k):
     assert r["lo"] < 0 < r["hi"]
 
 
-# ---- seeds to decide and verdicts -------------------------------------------------------------
-def first_n(e: float, paired: bool, confidence: float) -> int:
-    """The defining property, searched by hand: the first n whose t half-width (in standard deviations) is < e."""
+# ---- multiplicity, equivalence, counts ----------------------------------------------------------------
+def test_holm_exactly():
+    """By hand: 0.04, 0.001, 0.02, 0.03 sorted are 0.001, 0.02, 0.03, 0.04, times 4, 3, 2, 1: 0.004, 0.06, 0.06,
+    0.04 -> carried forward 0.004, 0.06, 0.06, 0.06; ties keep their order."""
+    got = stats.holm([0.04, 0.001, 0.02, 0.03])
+    assert got.dtype == np.float64 and got.tolist() == pytest.approx([0.06, 0.004, 0.06, 0.06], rel=1e-12)
+    assert stats.holm([0.02, 0.02]).tolist() == pytest.approx([0.04, 0.04])
+    assert stats.holm([0.0, 1.0]).tolist() == [0.0, 1.0]  # the ends of the range
+    assert stats.holm([0.3, 0.4]).tolist() == pytest.approx([0.6, 0.6])
+    assert stats.holm([0.51, 0.9]).tolist() == [1.0, 1.0]
+    got = stats.holm([NAN, 0.01, NAN, 0.02, 0.03])
+    assert np.isnan(got[[0, 2]]).all() and got[[1, 3, 4]].tolist() == pytest.approx([0.03, 0.04, 0.04])
+    for bad in ([-0.1], [1.01]):
+        with pytest.raises(ValueError, match=re.escape(f"got p_values={bad!r}")):
+            stats.holm(bad)
+    with pytest.raises(ValueError, match=re.escape("p_values must be one-dimensional, got shape (1, 2)")):
+        stats.holm([[0.1, 0.2]])
+
+
+TOST_KEYS = ("n_a", "n_b", "paired", "margin", "alpha", "confidence", "diff", "lo", "hi", "p_lower", "p_upper", "p",
+             "equivalent")
+
+
+def test_tost_paired_and_welch_by_hand():
+    a, b = np.array([5.0, 6.1, 7.0, 9.2]), np.array([5.1, 6.0, 7.2, 9.0])
+    d = a - b
+    se = d.std(ddof=1) / 2
+    pl, pu = float(st.t.sf((d.mean() + 0.5) / se, 3)), float(st.t.cdf((d.mean() - 0.5) / se, 3))
+    half = float(st.t.ppf(0.9, 3)) * se  # alpha 0.1: the 80 % interval
+    same(stats.tost(a, b, 0.5, paired=True, alpha=0.1),
+         dict(zip(TOST_KEYS, (4, 4, True, 0.5, 0.1, 0.8, d.mean(), d.mean() - half, d.mean() + half, pl, pu,
+                              max(pl, pu), max(pl, pu) < 0.1))))
+    b = np.array([4.0, 4.5, 4.0, 6.0, 3.0, 5.5])
+    va, vb = a.var(ddof=1) / 4, b.var(ddof=1) / 6
+    se = math.sqrt(va + vb)
+    df = (va + vb) ** 2 / (va**2 / 3 + vb**2 / 5)
+    diff = a.mean() - b.mean()
+    pl, pu = float(st.t.sf((diff + 4.0) / se, df)), float(st.t.cdf((diff - 4.0) / se, df))
+    half = float(st.t.ppf(0.95, df)) * se
+    same(stats.tost(a, b, 4.0, paired=False),
+         dict(zip(TOST_KEYS, (4, 6, False, 4.0, 0.05, 0.9, diff, diff - half, diff + half, pl, pu, max(pl, pu),
+                              max(pl, pu) < 0.05))))
+
+
+def test_tost_without_spread_or_values():
+    # every seed differs by exactly 0.5: inside a margin of 1, not inside a margin of 0.5 (the bound is excluded)
+    inside = stats.tost([1.5, 2.5, 3.5], [1.0, 2.0, 3.0], 1.0, paired=True)
+    assert (inside["p_lower"], inside["p_upper"], inside["p"], inside["equivalent"]) == (0.0, 0.0, 0.0, True)
+    assert (inside["lo"], inside["hi"]) == (0.5, 0.5)
+    edge = stats.tost([1.5, 2.5, 3.5], [1.0, 2.0, 3.0], 0.5, paired=True)
+    assert (edge["p_lower"], edge["p_upper"], edge["equivalent"]) == (0.0, 1.0, False)
+    below = stats.tost([0.0, 0.0], [1.0, 1.0], 1.0, paired=False)  # -1 is on the lower bound: not inside
+    assert (below["p_lower"], below["p_upper"], below["equivalent"]) == (1.0, 0.0, False)
+    one = stats.tost([1.0], [1.0, 2.0], 1.0, paired=False)
+    same(one, dict(zip(TOST_KEYS, (1, 2, False, 1.0, 0.05, 0.9, -0.5, NAN, NAN, NAN, NAN, NAN, False))))
+    assert math.isnan(stats.tost([], [1.0, 2.0], 1.0, paired=False)["diff"])
+    for margin in (0.0, -1.0, NAN):
+        with pytest.raises(ValueError, match=re.escape(f"got margin={margin!r}")):
+            stats.tost([1.0, 2.0], [1.0, 2.0], margin, paired=True)
+    for alpha in (0.0, 0.5):
+        with pytest.raises(ValueError, match=re.escape(f"got alpha={alpha!r}")):
+            stats.tost([1.0, 2.0], [1.0, 2.0], 1.0, paired=True, alpha=alpha)
+    with pytest.raises(ValueError, match="got 2 and 3"):
+        stats.tost([1.0, 2.0], [1.0, 2.0, 3.0], 1.0, paired=True)
+
+
+def test_fisher_exact_exactly():
+    """2 of 6 against 5 of 6, 7 successes in all: the first arm holds x = 1..6 of them in C(6, x) C(6, 7 - x) of the
+    C(12, 7) = 792 ways, 6, 90, 300, 300, 90, 6; the two-sided p sums those no likelier than the observed 90:
+    (6 + 90 + 90 + 6) / 792."""
+    r = stats.fisher_exact(2, 6, 5, 6, confidence=0.9)
+    want = stats.proportion_difference(2, 6, 5, 6, confidence=0.9)
+    assert list(r) == [*want, "k_a", "k_b", "odds_ratio"]
+    assert {k: r[k] for k in want} == {**want, "p": r["p"]}
+    assert r["p"] == pytest.approx(float(st.fisher_exact([[2, 4], [5, 1]]).pvalue), rel=1e-12)
+    assert r["p"] == pytest.approx((6 + 90 + 90 + 6) / 792, rel=1e-9)
+    assert r["odds_ratio"] == pytest.approx(2 * 1 / (4 * 5)) and (r["k_a"], r["k_b"]) == (2, 5)
+    for args, name in (((0, 0, 1, 2), "n_a=0"), ((3, 2, 1, 2), "k_a=3"), ((1, 2, -1, 2), "k_b=-1"),
+                       ((1, 2, 1, 0), "n_b=0")):
+        with pytest.raises(ValueError, match=re.escape(name)):
+            stats.fisher_exact(*args)
+
+
+# ---- power, seeds to decide and verdicts -------------------------------------------------------------
+def power_by_hand(e: float, n: float, paired: bool, alpha: float = 0.05) -> float:
+    df, nc = (n - 1, abs(e) * math.sqrt(n)) if paired else (2 * n - 2, abs(e) * math.sqrt(n / 2))
+    c = float(st.t.ppf(1 - alpha / 2, df))
+    return float(st.nct.sf(c, df, nc)) + float(st.nct.sf(c, df, -nc))
+
+
+def first_n(e: float, paired: bool, confidence: float, power: float = 0.8) -> int:
+    """The defining property, searched by hand: the first n whose power reaches ``power``."""
     n = 2
-    while True:
-        df, scale = (n - 1, 1 / math.sqrt(n)) if paired else (2 * n - 2, math.sqrt(2 / n))
-        if float(st.t.ppf(0.5 + confidence / 2, df)) * scale < e:
-            return n
+    while power_by_hand(e, n, paired, 1 - confidence) < power:
         n += 1
+    return n
+
+
+@pytest.mark.parametrize("paired", [True, False])
+def test_t_test_power_by_hand(paired):
+    for e, n, alpha in ((0.5, 10, 0.05), (-1.2, 3, 0.01), (0.3, 57.5, 0.1)):
+        assert stats.t_test_power(e, n, paired, alpha) == pytest.approx(power_by_hand(e, n, paired, alpha), rel=1e-12)
+    ns = np.arange(2, 10_001)
+    got = stats.t_test_power(0.5, ns, paired)
+    assert isinstance(got, np.ndarray) and np.isfinite(got).all() and np.all(np.diff(got) >= 0)  # no NaN in the tail
+    assert isinstance(stats.t_test_power(0.5, 10, paired), float)
+    assert stats.t_test_power(0.0, 10, paired) == pytest.approx(0.05, rel=1e-9)  # no effect: the test's size
 
 
 @pytest.mark.parametrize("paired", [True, False])
 def test_seeds_to_decide_by_hand(paired):
-    for e, confidence in ((100.0, 0.95), (1.5, 0.95), (0.8, 0.9), (-0.8, 0.9)):
-        assert stats.seeds_to_decide(e, paired, confidence) == first_n(abs(e), paired, confidence)
+    for e, confidence, power in ((100.0, 0.95, 0.8), (1.5, 0.95, 0.8), (0.8, 0.9, 0.8), (-0.8, 0.9, 0.5),
+                                 (0.8, 0.99, 0.9)):
+        assert stats.seeds_to_decide(e, paired, confidence, power) == first_n(e, paired, confidence, power)
     assert stats.seeds_to_decide(100.0, paired) == 2  # a huge effect decides with the fewest seeds there can be
     n = first_n(0.8, paired, 0.95)
     assert stats.seeds_to_decide(0.8, paired, limit=n) == n and stats.seeds_to_decide(0.8, paired, limit=n - 1) is None
     for e in (0.0, INF, -INF, NAN):
         assert stats.seeds_to_decide(e, paired) is None
+    for power in (0.0, 1.0, -0.1):
+        with pytest.raises(ValueError, match=re.escape(f"got power={power!r}")):
+            stats.seeds_to_decide(0.5, paired, power=power)
 
 
 @pytest.mark.parametrize("paired", [True, False])
-@pytest.mark.parametrize("n", [3, 7])
+@pytest.mark.parametrize("n", [3, 7, 10_000])
 def test_seeds_to_decide_at_the_boundary(paired, n):
-    """An effect just above the half-width at n seeds is decided at n, one just below it at n + 1."""
-    df, scale = (n - 1, 1 / math.sqrt(n)) if paired else (2 * n - 2, math.sqrt(2 / n))
-    half = float(st.t.ppf(0.975, df)) * scale
-    assert stats.seeds_to_decide(half * (1 + 1e-9), paired) == n
-    assert stats.seeds_to_decide(half * (1 - 1e-9), paired) == n + 1
+    """The effect whose power at n seeds is exactly 80 %: just above it is decided at n, just below at n + 1 (past
+    the default limit of 10 000 seeds: no answer)."""
+    from scipy import optimize
+
+    e = optimize.brentq(lambda e: power_by_hand(e, n, paired) - 0.8, 1e-4, 100, xtol=1e-14)
+    assert stats.seeds_to_decide(e * (1 + 1e-7), paired) == n
+    assert stats.seeds_to_decide(e * (1 - 1e-7), paired) == (n + 1 if n < 10_000 else None)
 
 
-def test_seeds_to_decide_limit_and_strict_inequality(monkeypatch):
-    """With a t quantile of exactly 1 the paired half-width is 1 / sqrt(n): an effect of 0.5 is decided at n = 5
-    (at n = 4 the half-width equals it), and the default limit is 10 000 seeds."""
-    monkeypatch.setattr(stats.st.t, "ppf", lambda q, df: 1.0)
-    assert stats.seeds_to_decide(0.5, paired=True) == 5
-    assert stats.seeds_to_decide(1 / math.sqrt(10_000.5), paired=True) is None
-    assert stats.seeds_to_decide(1 / math.sqrt(9_999.5), paired=True) == 10_000
+def claimed(p, diff=1.0, effect=1.0, paired=True, confidence=0.95) -> dict:
+    return {"diff": diff, "lo": NAN, "hi": NAN, "p": p, "effect_size": effect, "paired": paired,
+            "confidence": confidence}
 
 
-def claimed(lo, hi, effect=1.0, paired=True, confidence=0.95) -> dict:
-    return {"lo": lo, "hi": hi, "effect_size": effect, "paired": paired, "confidence": confidence}
+def decided(verdict, p, seeds=None) -> dict:
+    return {"verdict": verdict, "p_adjusted": p, "seeds_to_decide": seeds}
 
 
-def test_verdict_rule_on_constructed_intervals():
-    assert stats.verdict(claimed(0.1, 2.0)) == {"verdict": "supported", "seeds_to_decide": None}
-    assert stats.verdict(claimed(-2.0, -0.1)) == {"verdict": "contradicted", "seeds_to_decide": None}
-    assert stats.verdict(claimed(0.1, 2.0), higher_is_better=False) == {"verdict": "contradicted",
-                                                                         "seeds_to_decide": None}
-    assert stats.verdict(claimed(-2.0, -0.1), higher_is_better=False) == {"verdict": "supported",
-                                                                           "seeds_to_decide": None}
-    for lo, hi in ((0.0, 1.0), (-1.0, 0.0), (-1.0, 1.0)):  # an interval touching 0 does not exclude it
-        for better in (True, False):
-            v = stats.verdict(claimed(lo, hi, 0.8, False, 0.9), better)
-            assert v == {"verdict": "inconclusive", "seeds_to_decide": stats.seeds_to_decide(0.8, False, 0.9)}
-    assert stats.verdict({"lo": -1.0, "hi": 1.0, "effect_size": 0.8, "paired": True})["seeds_to_decide"] == \
-        stats.seeds_to_decide(0.8, True, 0.95)  # confidence defaults to 95 %
-    for lo, hi in ((NAN, 1.0), (0.5, NAN), (0.5, INF), (-INF, -0.5)):
-        assert stats.verdict(claimed(lo, hi)) == {"verdict": "inconclusive", "seeds_to_decide": None}
+def test_verdict_rule_on_constructed_p_values():
+    same(stats.verdict(claimed(0.01)), decided("supported", 0.01))
+    same(stats.verdict(claimed(0.01, diff=-2.0)), decided("contradicted", 0.01))
+    same(stats.verdict(claimed(0.01), higher_is_better=False), decided("contradicted", 0.01))
+    same(stats.verdict(claimed(0.01, diff=-2.0), higher_is_better=False), decided("supported", 0.01))
+    # 0.05 itself does not count; the adjusted p decides, not the raw one
+    same(stats.verdict(claimed(0.05, effect=0.8)), decided("inconclusive", 0.05, stats.seeds_to_decide(0.8, True)))
+    same(stats.verdict(claimed(0.01), p_adjusted=0.05), decided("inconclusive", 0.05, stats.seeds_to_decide(1.0, True)))
+    same(stats.verdict(claimed(0.3), p_adjusted=0.049), decided("supported", 0.049))
+    # the seeds to decide at alpha / family size, for the claim's pairing
+    same(stats.verdict(claimed(0.2, effect=0.8, paired=False), family_size=4),
+         decided("inconclusive", 0.2, stats.seeds_to_decide(0.8, False, 1 - 0.05 / 4)))
+    same(stats.verdict(claimed(0.07), alpha=0.1), decided("supported", 0.07))
+    same(stats.verdict(claimed(0.2), alpha=0.1, family_size=2),
+         decided("inconclusive", 0.2, stats.seeds_to_decide(1.0, True, 1 - 0.1 / 2)))
+    # no direction, no p-value, no effect size: nothing decided
+    same(stats.verdict(claimed(0.0, diff=0.0, effect=0.0)), decided("inconclusive", 0.0))
+    for p in (NAN, None):
+        same(stats.verdict(claimed(p)), decided("inconclusive", NAN))
+    same(stats.verdict(claimed(0.01, diff=NAN)), decided("inconclusive", 0.01, stats.seeds_to_decide(1.0, True)))
+    same(stats.verdict({**claimed(0.5), "effect_size": None}), decided("inconclusive", 0.5))
+
+
+def test_equivalence_verdict_on_constructed_p_values():
+    same(stats.equivalence_verdict({"p": 0.01}), decided("equivalent", 0.01))
+    same(stats.equivalence_verdict({"p": 0.01}, p_adjusted=0.05), decided("not shown equivalent", 0.05))
+    same(stats.equivalence_verdict({"p": 0.07}, alpha=0.1), decided("equivalent", 0.07))
+    for p in (NAN, None):
+        same(stats.equivalence_verdict({"p": p}), decided("not shown equivalent", NAN))
 
 
 # ---- the report's cells, claims and verdicts ------------------------------------------------------
@@ -316,15 +463,16 @@ def test_claim_pairs_the_arms_by_seed():
     b = [eval_run(0, 0.4), eval_run(1, 0.65), eval_run(2, 0.7)]
     c = report.claim("x.id", "A beats B", "rate", ("pf", a), ("none", b), rate, pct=True, counts=counts, low=0.0)
     want = stats.difference([0.5, 0.7, 0.9], [0.4, 0.65, 0.7], paired=True)
-    assert list(c) == ["id", "claim", "measure", "higher_is_better", "pct", "a", "b", "difference", "method",
-                       "verdict", "seeds_to_decide"]
+    assert list(c) == ["id", "claim", "measure", "higher_is_better", "pct", "a", "b", "difference", "method", "kind",
+                       "p", "verdict", "p_adjusted", "seeds_to_decide", "family_size"]
     assert (c["id"], c["claim"], c["measure"], c["higher_is_better"], c["pct"]) == ("x.id", "A beats B", "rate", True,
                                                                                     True)
     same(c["difference"], want)
     same(c["a"], {"arm": "pf", **report.ci([0.5, 0.7, 0.9], True, low=0.0)})
     same(c["b"], {"arm": "none", **report.ci([0.4, 0.65, 0.7], True, low=0.0)})
-    assert c["method"] == "paired t over seeds"
-    assert {k: c[k] for k in ("verdict", "seeds_to_decide")} == stats.verdict(want)
+    assert c["method"] == "paired t over seeds" and c["kind"] == "difference" and c["p"] == want["p"]
+    assert {k: c[k] for k in ("verdict", "p_adjusted", "seeds_to_decide")} == stats.verdict(want)
+    assert c["family_size"] == 1  # alone until the report adjusts it over its family
 
 
 def test_claim_over_different_seeds_is_welch_and_keeps_the_direction():
@@ -366,21 +514,62 @@ def test_not_tested_and_both_tasks_exactly():
     assert report.not_tested("n.p", "a claim", "why not") == {"id": "n.p", "claim": "a claim", "verdict": "not tested",
                                                               "why": "why not"}
     q = {"id": "qtable.success", "verdict": "supported"}
-    n1, n2 = {"id": "neat.best@1", "verdict": "contradicted"}, {"id": "neat.best@2", "verdict": "supported"}
-    other = {"id": "neat.mean_fitness@2", "verdict": "contradicted"}
+    n1 = {"id": "neat.retest.pf-vs-none@deterministic/10/25", "verdict": "contradicted"}
+    n2 = {"id": "neat.retest.pf-vs-none@deterministic/20/50", "verdict": "supported"}
+    act = {"id": "neat.retest.pf-vs-none@actuation/20/50", "verdict": "contradicted"}
+    other = {"id": "neat.robust.pf-vs-none@deterministic/20/50", "verdict": "contradicted"}
+    pose = {"id": "neat.retest.pose-vs-none@deterministic/20/50", "verdict": "contradicted"}
     text = ("Both tasks: a gap between filtered and unfiltered runs (state estimation is a critical component, "
             "not preprocessing)")
-    assert report.both_tasks([q, n1, n2, other]) == {
-        "id": "both_tasks", "claim": text, "from": ["qtable.success", "neat.best@2"], "verdict": "supported",
-        "why": "qtable.success: supported; neat.best@2: supported"}
+    assert report.both_tasks([q, n1, n2, act, other, pose]) == {
+        "id": "both_tasks", "claim": text, "from": ["qtable.success", n2["id"]], "verdict": "supported",
+        "why": f"qtable.success: supported; {n2['id']}: supported"}
+    assert report.both_tasks([q, act])["from"] == ["qtable.success", act["id"]]  # no deterministic car: any car
     for qv, nv, want in (("supported", "inconclusive", "inconclusive"),
                          ("inconclusive", "supported", "inconclusive"),
                          ("contradicted", "supported", "contradicted"),
                          ("inconclusive", "contradicted", "contradicted"),
                          ("inconclusive", "inconclusive", "inconclusive")):
         got = report.both_tasks([{**q, "verdict": qv}, {**n2, "verdict": nv}])
-        assert got["verdict"] == want and got["why"] == f"qtable.success: {qv}; neat.best@2: {nv}"
-    assert report.both_tasks([n1, n2]) is None and report.both_tasks([q, other]) is None
+        assert got["verdict"] == want and got["why"] == f"qtable.success: {qv}; {n2['id']}: {nv}"
+    assert report.both_tasks([n1, n2]) is None and report.both_tasks([q, other, pose]) is None
+
+
+def test_holm_adjust_decides_the_tested_claims_once_over_the_family():
+    """Three tested claims (one without a p-value), two untested: the family is the two with a p-value."""
+    from trainers import report
+
+    a, b = [eval_run(s, r) for s, r in enumerate((0.5, 0.7, 0.9))], [eval_run(s, r) for s, r in enumerate((0.4, 0.6,
+                                                                                                         0.85))]
+    diff = report.claim("d", "A beats B", "rate", ("pf", a), ("none", b), rate, pct=True)
+    level = report.equivalence_claim("e", "A and B are level", "rate", ("pf", a), ("kf", b), rate, margin=0.5)
+    lone = report.claim("l", "one run", "rate", ("pf", a[:1]), ("none", b[:1]), rate)
+    untested = [report.not_tested("n", "x", "y"), {"id": "r", "claim": "runs", "verdict": "runs", "why": "w"}]
+    claims = [diff, untested[0], level, lone, untested[1]]
+    assert report.holm_adjust(claims) == 2
+    adjusted = stats.holm([diff["p"], level["p"]])
+    assert (diff["p_adjusted"], level["p_adjusted"]) == pytest.approx(tuple(adjusted))
+    assert diff["family_size"] == level["family_size"] == lone["family_size"] == 2
+    assert diff["verdict"] == stats.verdict(diff["difference"], True, adjusted[0], 2)["verdict"]
+    assert level["verdict"] == stats.equivalence_verdict(level["equivalence"], adjusted[1])["verdict"] == "equivalent"
+    assert lone["verdict"] == "inconclusive" and math.isnan(lone["p_adjusted"])
+    assert untested == claims[1:2] + claims[4:] and all("p_adjusted" not in c for c in untested)
+
+
+def test_count_cell_and_learned_claim_exactly():
+    from trainers import report
+
+    lo, hi = stats.wilson_interval(2, 5)
+    same(report.count_cell(2, 5, "runs learned"), {"n": 5, "mean": 0.4, "lo": lo, "hi": hi, "pct": True,
+                                                   "note": "2 of 5 runs learned"})
+    same(report.count_cell(0, 0, "runs"), {"n": 0, "mean": NAN, "lo": NAN, "hi": NAN, "pct": True,
+                                           "note": "0 of 0 runs"})
+    runs = [{"config": {"seed": s}, "metrics": {"success_rate": r}} for s, r in enumerate((0.5, 0.49, 0.9, 0.0))]
+    c = report.learned_claim("x", "A learns more", ("pf", runs[:3]), ("none", runs[3:]), report.learned)
+    same(c["difference"], stats.fisher_exact(2, 3, 0, 1))  # 0.5 counts as learned, 0.49 does not
+    assert (c["a"]["note"], c["b"]["note"], c["kind"], c["p"]) == ("2 of 3 runs learned", "0 of 1 runs learned",
+                                                                    "difference", c["difference"]["p"])
+    assert c["measure"] == "runs that learned (final greedy success >= 50%)" and c["higher_is_better"] is True
 
 
 # ---- the Q-update, epsilon and the state index -----------------------------------------------------

@@ -14,7 +14,8 @@ import pytest
 from trainers import reproduce
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-VERDICTS = {"supported", "contradicted", "inconclusive", "not tested"}
+VERDICTS = {"supported", "contradicted", "inconclusive", "not tested", "runs", "equivalent", "not shown equivalent",
+            "not decidable"}
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -43,8 +44,9 @@ def test_every_unit_ran_and_is_recorded(tiny):
             runs = [out / u["out"]] if u["seeds"] is None else [out / u["out"] / f"seed-{k}" for k in u["seeds"]]
             assert all((run / "metrics.json").is_file() for run in runs)
     neat = [u for u in recorded.values() if u["meta"]["stage"] == "neat"]  # every arm's seeds side by side
-    assert sorted((u["meta"]["level"], u["meta"]["filter"], tuple(u["seeds"])) for u in neat) == [
-        (lv, f, (0,)) for lv in ("0/0", "20/50") for f in ("none", "pf", "pose")]
+    assert sorted((u["meta"]["car"], u["meta"]["filter"], tuple(u["seeds"])) for u in neat) == [
+        (car, f, (0,)) for car in ("actuation", "deterministic") for f in ("dead-reckoning", "none", "pf", "pose")]
+    assert {(u["meta"]["level"], u["meta"]["track"]) for u in neat} == {("20/50", "default")}
     assert all(u["status"] == "done" for u in recorded.values() if u["meta"]["stage"] in ("qtable", "sweep"))
 
 
@@ -69,7 +71,7 @@ def test_report_holds_every_table_with_numbers(tiny):
     for name in ("python", "torch", "torchrl", "tensordict", "neat-python", "scipy"):
         assert name in text.split("Machine, versions")[1]
     assert re.search(r"ran its units on a local Ray with 2 workers in \d+ s of wall time", text)
-    assert "| neat | 6 | 6 | 6 | 0 | 0 |" in text  # 2 levels x 3 arms, one seed each
+    assert "| neat | 8 | 8 | 8 | 0 | 0 |" in text  # 2 car settings x 4 arms, one seed each
 
 
 def test_claims_carry_their_data_and_verdicts(tiny):
@@ -89,12 +91,15 @@ def test_claims_carry_their_data_and_verdicts(tiny):
                if line.startswith("| Q-learning: filtering raises the success rate"))
     d = success["difference"]["effect_size"]
     assert f"effect size (Cohen's d of the paired differences) {reproduce.report.number(d)}; n = 2 and 2 seeds" in row
-    # NEAT: the per-radar filter and the pose filter, each against no filter, from the per-seed runs of the units
-    for arm, suffix in (("pf", ""), ("pose", ".pose")):
-        best = claims[f"neat.best{suffix}@20 deg / 50 px"]
-        assert (best["a"]["arm"], best["b"]["arm"], best["a"]["n"], best["b"]["n"]) == (arm, "none", 1, 1)
-        seed0 = json.loads((out / "neat" / f"{arm}-a20-d50" / "seed-0" / "metrics.json").read_text())
-        assert best["a"]["mean"] == pytest.approx(seed0["best"])
+    # NEAT: each filter against no filter and the pose filter against dead reckoning, on each car, measured by
+    # the winners' re-test at the training noise of the per-seed runs of the units
+    for car, suffix in (("deterministic", ""), ("actuation", "-actuation")):
+        for arm, control in (("pf", "none"), ("pose", "none"), ("pose", "dead-reckoning")):
+            retest = claims[f"neat.retest.{arm}-vs-{control}@{car}/20/50"]
+            assert (retest["a"]["arm"], retest["b"]["arm"], retest["a"]["n"], retest["b"]["n"]) == (arm, control, 1, 1)
+            seed0 = json.loads((out / "neat" / f"{arm}-a20-d50{suffix}" / "seed-0" / "metrics.json").read_text())
+            assert retest["a"]["mean"] == pytest.approx(seed0["retest"]["trained"]["mean"])
+            assert retest["p_adjusted"] is None or retest["p_adjusted"] >= retest["p"]
 
 
 def test_figures_exist_and_are_pngs(tiny):

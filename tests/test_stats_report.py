@@ -1,7 +1,8 @@
 """Tests of the report on constructed data: verdicts on a clear effect, a clear reverse effect and pure noise
 (over seeds, paired, and over evaluation episodes with one seed), claims combined by id, the rendered tables,
-a unit whose metrics file is broken; and the phase statistics (mean, variance, CV, sliding mean) against
-values computed by hand."""
+a unit whose metrics file is broken; verdicts Holm-adjusted over the report's claims, PF and KF level by an
+equivalence test, a late CV that cannot be decided, NEAT judged by the winners' re-test per car, DQN by the runs
+that learned; and the phase statistics (mean, variance, CV, sliding mean) against values computed by hand."""
 
 from __future__ import annotations
 
@@ -97,13 +98,17 @@ def test_one_seed_decides_over_evaluation_episodes(tmp_path, pf, none, expected)
 
 def test_combined_claim_is_keyed_on_ids_not_text():
     parts = [{"id": "qtable.success", "claim": "anything at all", "verdict": "supported"},
-             {"id": "neat.best@10 deg / 25 px", "claim": "x", "verdict": "supported"},
-             {"id": "neat.best@20 deg / 50 px", "claim": "Q-learning: filtering raises", "verdict": "contradicted"}]
+             {"id": "neat.retest.pf-vs-none@deterministic/10/25", "claim": "x", "verdict": "supported"},
+             {"id": "neat.retest.pf-vs-none@deterministic/20/50", "claim": "Q-learning: filtering raises",
+              "verdict": "contradicted"},
+             {"id": "neat.retest.pf-vs-none@actuation/20/50", "claim": "x", "verdict": "supported"}]
     combined = report.both_tasks(parts)
-    assert combined["verdict"] == "contradicted" and combined["from"] == ["qtable.success", "neat.best@20 deg / 50 px"]
+    top = "neat.retest.pf-vs-none@deterministic/20/50"  # the paper's car, where it ran
+    assert combined["verdict"] == "contradicted" and combined["from"] == ["qtable.success", top]
     assert report.both_tasks(parts[:1]) is None
     parts[2]["verdict"] = "supported"
     assert report.both_tasks(parts)["verdict"] == "supported"
+    assert report.both_tasks([parts[0], parts[3]])["from"] == ["qtable.success", parts[3]["id"]]
 
 
 def test_rendered_tables_hold_the_data(tmp_path):
@@ -116,6 +121,8 @@ def test_rendered_tables_hold_the_data(tmp_path):
     assert "| paper: with PF | 67.0% | - |" in table2
     row = next(ln for ln in text.splitlines() if ln.startswith("| Q-learning: filtering raises the success rate"))
     assert "**" + data["claims"][0]["verdict"] + "**" in row and "paired t over seeds" in row
+    c = data["claims"][0]  # the raw and the Holm-adjusted p have columns of their own
+    assert f"| {report.number(c['p'])} | {report.number(c['p_adjusted'])} |" in row
     json.dumps(data, allow_nan=False)  # report.json holds no NaN
 
 
@@ -262,3 +269,188 @@ def test_qtable_figures_plot_the_sliding_means_of_the_runs(tmp_path, monkeypatch
     (line,) = right.get_lines()
     np.testing.assert_allclose(line.get_xdata(), 40 + np.arange(17) + 3)
     np.testing.assert_allclose(line.get_ydata(), sliding(late, 4))
+
+
+# ---- the claim family: Holm-adjusted verdicts ---------------------------------------------------------
+def test_verdicts_are_holm_adjusted_over_the_whole_family(tmp_path):
+    """Five Q-learning claims carry a p-value (success, late CV, late mean, convergence, early CV; the last three
+    have no difference here, p = 1). The late CV is clear; the success gain is borderline: decided alone (raw p
+    below 0.05), inconclusive once adjusted for the family."""
+    pf, none = [0.52, 0.55, 0.52, 0.55, 0.51, 0.54], [0.50, 0.51, 0.51, 0.50, 0.51, 0.50]
+    raw = stats.difference(pf, none, paired=True)
+    assert 0.0125 < raw["p"] < 0.05  # below 0.05 alone, above it times 4 (second smallest of the five)
+    out = reproduction(tmp_path, {"pf": pf, "none": none},
+                       {"pf": [0.01, 0.012, 0.011, 0.01, 0.012, 0.011], "none": [0.2, 0.22, 0.19, 0.2, 0.21, 0.2]})
+    data = report.build(out)
+    assert data["family_size"] == 5
+    c = {x["id"]: x for x in data["claims"]}
+    success = c["qtable.success"]
+    assert success["p"] == pytest.approx(raw["p"]) and success["p_adjusted"] == pytest.approx(4 * raw["p"])
+    assert success["verdict"] == "inconclusive" and success["family_size"] == 5
+    assert stats.verdict(success["difference"])["verdict"] == "supported"  # what a family of one would say
+    assert success["seeds_to_decide"] == stats.seeds_to_decide(success["difference"]["effect_size"], True, 1 - 0.01)
+    assert c["qtable.late_cv"]["verdict"] == "supported"
+    tested = [x for x in data["claims"] if "kind" in x]
+    assert all(x["p_adjusted"] >= x["p"] for x in tested)
+    text = report.render(data)
+    assert "Holm-adjusted over the 5 claims" in text and "| claim | verdict | p | Holm-adjusted p | evidence |" in text
+    assert "80% power" in next(ln for ln in text.splitlines() if ln.startswith("| Q-learning: filtering raises"))
+
+
+def test_pf_and_kf_level_is_an_equivalence_test(tmp_path):
+    """PF and KF within a point of each other on every seed: equivalent within the 2-point margin; 10 points
+    apart: not shown equivalent."""
+    level = claims(reproduction(tmp_path / "a", {"pf": [0.90, 0.92, 0.91, 0.93], "kf": [0.905, 0.915, 0.91, 0.925],
+                                                 "none": [0.3, 0.35, 0.33, 0.31]}))["qtable.pf_kf_level"]
+    assert level["kind"] == "equivalence" and level["verdict"] == "equivalent"
+    assert level["equivalence"]["margin"] == report.PF_KF_MARGIN == 0.02
+    assert -0.02 < level["equivalence"]["lo"] and level["equivalence"]["hi"] < 0.02
+    apart = claims(reproduction(tmp_path / "b", {"pf": [0.90, 0.92, 0.91, 0.93], "kf": [0.80, 0.83, 0.81, 0.82]}))
+    assert apart["qtable.pf_kf_level"]["verdict"] == "not shown equivalent"
+
+
+def test_late_cv_is_not_decidable_when_the_sliding_mean_cannot_be_told_from_zero(tmp_path):
+    """The unfiltered arm's late sliding mean: 100 values of a 50-episode window, CV 1. Counted as 100 independent
+    values (what the run flagged) the mean is 20 standard errors from zero; over its effective ~2.4 values it is
+    1.5, under the 2 of cv_zero_tol: its CV measures nothing and the claim is not decided on it."""
+    out = reproduction(tmp_path, {"pf": [0.9, 0.91, 0.92], "none": [0.3, 0.31, 0.32]},
+                       {"pf": [0.02, 0.022, 0.021], "none": [2.0, 2.0, 2.0]})  # sliding CV = half of these
+    late = json.loads((out / "qtable" / "none-s0" / "metrics.json").read_text())["phases"]["late"]["sliding_mean"]
+    assert late["cv_meaningful"] and not stats.cv_meaningful(late["mean"], late["std"], late["n"], 2.0, 50)
+    data = report.build(out)
+    c = {x["id"]: x for x in data["claims"]}["qtable.late_cv"]
+    assert c["verdict"] == "not decidable" and "kind" not in c and "no filter in 3 of 3 runs" in c["why"]
+    assert (c["a"]["arm"], c["b"]["arm"], c["higher_is_better"]) == ("pf", "none", False)  # shown, not tested
+    assert c["b"]["mean"] == pytest.approx(1.0)
+    row = next(ln for ln in report.render(data).splitlines() if ln.startswith("| Q-learning: filtering lowers"))
+    assert "| **not decidable** | - | - |" in row and "cannot be told from zero" in row
+    assert data["family_size"] == 4  # not in the family
+    table = next(b for b in data["sections"][0]["blocks"] if b.get("title", "").startswith("Table 1"))
+    none_row = next(r for r in table["rows"] if r[0] == "no filter")
+    assert "not meaningful" in none_row[9]["note"] and not table["rows"][1][9]["note"]
+
+
+# ---- NEAT: the re-test is the measure, arms per car ------------------------------------------------
+def fake_neat_run(out: Path, arm: str, seed: int, retest: float, best: float, car: str | None = None,
+                  level: tuple[float, float] = (20, 50), track: str | None = None) -> dict:
+    """A NEAT unit's run (one seed) holding only what the report reads; ``car=None`` (``track=None``): a run from
+    before the car (the track) had a choice."""
+    a, d = level
+    name = f"{car or 'old'}-{track or 'default'}-{arm}-a{a:g}-d{d:g}-s{seed}"
+    run = out / "neat" / name
+    run.mkdir(parents=True)
+    config = {"seed": seed, "generations": 20, "pop_size": 30, "episodes_per_genome": 1, "max_steps": 500,
+              "track": "oval", "retest_episodes": 20}
+    metrics = {"best": best, "mean": best / 2, "mean_per_generation": [best / 4, best / 2],
+               "retest": {"trained": {"mean": retest, "angle_noise": a, "distance_noise": d},
+                          "higher": {"mean": retest / 2, "angle_noise": 30, "distance_noise": 75}}}
+    (run / "config.json").write_text(json.dumps(config))
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    meta = {"stage": "neat", "level": f"{a:g}/{d:g}", "angle_noise": a, "distance_noise": d, "filter": arm,
+            "seed": seed} | ({} if car is None else {"car": car}) | ({} if track is None else {"track": track})
+    return {"name": f"neat/{name}", "trainer": "neat", "out": f"neat/{name}", "meta": meta, "status": "done",
+            "error": None, "wall_s": 1.0}
+
+
+def write_units(out: Path, records: list[dict]) -> Path:
+    (out / "units.json").write_text(json.dumps({"scale": "test", "command": "constructed", "units": records}))
+    return out
+
+
+def test_neat_claims_measure_the_retest_not_the_best_fitness(tmp_path):
+    """Old runs (no car: the deterministic car). The filtered winners re-test higher while their best fitness at
+    the last generation is lower: the claim follows the re-test; the best fitness is in the table beside it."""
+    records = [fake_neat_run(tmp_path, arm, s, retest, best)
+               for s in range(4) for arm, retest, best in (("pf", 900 + 10 * s, 8000 + s), ("none", 500 + 12 * s,
+                                                                                               9000 + 3 * s))]
+    data = report.build(write_units(tmp_path, records))
+    c = {x["id"]: x for x in data["claims"]}
+    primary = c["neat.retest.pf-vs-none@deterministic/20/50"]
+    assert primary["verdict"] == "supported" and primary["measure"].startswith("winner's mean return over 20 re-test")
+    assert (primary["a"]["mean"], primary["b"]["mean"]) == pytest.approx((915, 518))
+    assert c["neat.robust.pf-vs-none@deterministic/20/50"]["measure"] == "winner's mean return at the higher noise"
+    assert not any(k.startswith("neat.best") or k.startswith("neat.mean_fitness") for k in c)
+    table = next(b for b in data["sections"][2]["blocks"] if "rows" in b)
+    assert table["columns"][4].startswith("re-test, trained noise") and "best" in table["columns"][5]
+    pf_row = next(r for r in table["rows"] if r[2] == "particle filter")
+    assert pf_row[:4] == ["deterministic", "20/50", "particle filter", 4]
+    assert pf_row[4]["mean"] == pytest.approx(915) and pf_row[5]["mean"] == pytest.approx(8001.5)
+
+
+def test_neat_arms_are_grouped_by_car_with_pose_against_dead_reckoning(tmp_path):
+    arms = {"none": 500, "oracle": 3000, "dead-reckoning": 700, "pose": 2000, "pf": 400, "kf": 450, "learned": 800}
+    records = [fake_neat_run(tmp_path, arm, s, v + 7 * s * (i + 1), 8000, car=car)
+               for car in ("deterministic", "actuation") for i, (arm, v) in enumerate(arms.items()) for s in range(3)]
+    records += [fake_neat_run(tmp_path, arm, s, 900 + 50 * s * (arm == "pf"), 9000, car="deterministic",
+                              level=(0, 0)) for arm in ("none", "pf") for s in range(3)]  # no noise: no claims
+    records += [fake_neat_run(tmp_path, arm, s, v + 5 * s, 8000, car="actuation", track="tutorial")
+                for arm, v in (("none", 400), ("pose", 1500)) for s in range(3)]  # a second track: its own setting
+    data = report.build(write_units(tmp_path, records))
+    ids = [x["id"] for x in data["claims"] if x["id"].startswith("neat.")]
+    assert not any(i.endswith("@deterministic/0/0") for i in ids)
+    for car in ("deterministic", "actuation"):
+        for arm in ("pf", "pose", "kf", "learned"):
+            assert f"neat.retest.{arm}-vs-none@{car}/20/50" in ids and f"neat.robust.{arm}-vs-none@{car}/20/50" in ids
+        assert f"neat.retest.pose-vs-dead-reckoning@{car}/20/50" in ids
+    assert not any("oracle" in i for i in ids)  # the upper bound: in the table, not a claim
+    c = {x["id"]: x for x in data["claims"]}
+    det, act = c["neat.retest.pose-vs-dead-reckoning@deterministic/20/50"], c[
+        "neat.retest.pose-vs-dead-reckoning@actuation/20/50"]
+    assert (det["a"]["arm"], det["b"]["arm"]) == ("pose", "dead-reckoning")
+    assert "deterministic car" in det["claim"] and "does not test" in det["claim"]
+    assert "actuation noise" in act["claim"] and "does not test" not in act["claim"]
+    table = next(b for b in data["sections"][2]["blocks"] if "rows" in b)
+    assert "neat.retest.pose-vs-none@actuation-tutorial/20/50" in ids
+    assert "track tutorial" in c["neat.retest.pose-vs-none@actuation-tutorial/20/50"]["claim"]
+    assert {(r[0], r[1], r[2]) for r in table["rows"]} >= {("actuation", "20/50", "oracle (true readings)"),
+                                                           ("deterministic", "0/0", "particle filter")}
+    figures = [b["figure"] for b in data["sections"][2]["blocks"] if "figure" in b]
+    assert "figures/neat_fitness-a20-d50.png" in figures and "figures/neat_fitness-actuation-a20-d50.png" in figures
+    assert "figures/neat_fitness-actuation-tutorial-a20-d50.png" in figures
+
+
+# ---- DQN: judged by the runs that learned -------------------------------------------------------------
+def fake_dqn_run(out: Path, arm: str, seed: int, success: float) -> dict:
+    name = f"{arm}-s{seed}"
+    run = out / "dqn" / name
+    run.mkdir(parents=True)
+    config = {"seed": seed, "env": {"task": "reach", "num_envs": 4}, "collector": {"total_frames": 1000},
+              "logging": {"eval_episodes": 100}}
+    k = round(100 * success)
+    metrics = {"success_rate": k / 100, "successes": k, "episodes": 100, "mean_return": success, "obs_rmse": 0.1}
+    (run / "config.json").write_text(json.dumps(config))
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    return {"name": f"dqn/{name}", "trainer": "dqn", "out": f"dqn/{name}",
+            "meta": {"stage": "dqn", "filter": arm, "seed": seed}, "status": "done", "error": None, "wall_s": 1.0}
+
+
+def test_dqn_is_judged_by_the_runs_that_learned(tmp_path):
+    """Bimodal runs: the particle filter's 5 runs all learn (~90 %), none of the unfiltered 5 does (0 %). Fisher's
+    exact test on 5 of 5 against 0 of 5: p = 2 / 252, supported; no t interval over the success rates. A run at
+    exactly the 50 % threshold counts as learned."""
+    rates = {"pf": [0.9, 0.88, 0.92, 0.9, 0.5], "none": [0.0] * 5}
+    records = [fake_dqn_run(tmp_path, a, s, r) for a, rs in rates.items() for s, r in enumerate(rs)]
+    data = report.build(write_units(tmp_path, records))
+    c = {x["id"]: x for x in data["claims"]}
+    learned = c["dqn.learned"]
+    assert learned["method"] == "Fisher's exact test on the runs that learned"
+    assert learned["p"] == pytest.approx(2 / 252) and learned["verdict"] == "supported"
+    assert (learned["a"]["note"], learned["b"]["note"]) == ("5 of 5 runs learned", "0 of 5 runs learned")
+    assert "dqn.success" not in c
+    text = report.render(data)
+    row = next(ln for ln in text.splitlines() if ln.startswith("| Extension: DQN with the particle filter"))
+    assert "5 of 5 runs learned" in row and "Fisher" in row
+    assert report.LEARNED_THRESHOLD == 0.5
+
+
+def test_dqn_pipeline_that_runs_at_zero_success_is_not_evidence(tmp_path):
+    """Every arm at 0 %: the pipeline runs (verdict "runs", outside the family), and nothing is supported."""
+    records = [fake_dqn_run(tmp_path, a, s, 0.0) for a in ("none", "kf", "pf") for s in range(3)]
+    data = report.build(write_units(tmp_path, records))
+    c = {x["id"]: x for x in data["claims"]}
+    assert c["dqn.plugs_in"]["verdict"] == "runs" and "kind" not in c["dqn.plugs_in"]
+    assert c["dqn.learned"]["verdict"] == "inconclusive" and c["dqn.learned"]["p"] == 1.0
+    assert data["family_size"] == 1  # only dqn.learned
+    assert not any(x["verdict"] == "supported" for x in data["claims"])
+    row = next(ln for ln in report.render(data).splitlines() if ln.startswith("| Extension: the filter transform"))
+    assert "| **runs** | - | - |" in row

@@ -18,6 +18,8 @@ from envs.render import load_trajectory, main
 from envs.tracks import Track, distance_to
 from tests import drawn_maps as dm
 
+pytestmark = pytest.mark.usefixtures("track_cache_in_tmp")  # built maps never reach the user's cache
+
 
 def ring_track(width=300, height=200, inner=60, start=(150.0, 40.0)) -> Track:
     """A rectangular ring road: outer wall 10 px from the edge, an inner island `inner` px in."""
@@ -123,12 +125,6 @@ def test_png_round_trip(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # Hand-drawn maps
 # ----------------------------------------------------------------------------------------------
-@pytest.fixture(scope="module", autouse=True)
-def _cache_in_tmp(tmp_path_factory):
-    """Every PNG map of this module is cached in a fresh folder, never in the user's cache."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setitem(tracks._cfg()["map"], "cache_dir", str(tmp_path_factory.mktemp("track-cache")))
-        yield
 
 
 @pytest.fixture(scope="module")

@@ -63,6 +63,22 @@ GRADIENT_MODES = (None, "stop_gradient", "soft")
 CHUNK_PARTICLES = 2**19
 
 
+def failed_controls(control, batch_shape: torch.Size) -> tuple[Tensor | None, Tensor | None]:
+    """``(rows [*B] whose control has a NaN or inf, the control with those entries zeroed)``;
+    ``(None, control)`` when every control is finite (or there is no control tensor). The particle and the
+    Kalman filter both keep such rows as they were and count a collapse."""
+    if not isinstance(control, Tensor) or not control.is_floating_point():
+        return None, control
+    finite = torch.isfinite(control)
+    if bool(finite.all()):
+        return None, control
+    rows = ~finite.all(-1) if control.dim() > 0 else ~finite
+    if rows.shape != batch_shape[: rows.dim()]:  # a control shared by every row, or shaped otherwise
+        rows = (~finite).any().expand(batch_shape)
+    rows = rows.reshape(*rows.shape, *([1] * (len(batch_shape) - rows.dim()))).expand(batch_shape)
+    return rows, torch.where(finite, control, torch.zeros_like(control))
+
+
 def _log_normaliser(joint: Tensor, floor: float) -> Tensor | None:
     """``logsumexp`` over the last dim ``[*B, 1]``, or ``None`` if any row's is not finite (a NaN or +inf
     somewhere, or every entry -inf) or below ``floor``: the caller then takes the careful path."""
@@ -279,7 +295,7 @@ class ParticleFilter(nn.Module):
         ``observation [*B, Z]`` (``None``: predict only)."""
         if observation is not None:
             self._check_observation(observation, state.log_weights)
-        failed, control = self._failed_controls(control, state.log_weights.shape[:-1])
+        failed, control = failed_controls(control, state.log_weights.shape[:-1])
         # Chunks draw chunk by chunk; blocks of rows with their own generators draw block by block.
         chunks = None if isinstance(generator, rng.BlockGenerators) else self._chunks(state, observation, control)
         if chunks is not None:
@@ -317,21 +333,6 @@ class ParticleFilter(nn.Module):
         if observation.shape[: len(batch_shape)] != batch_shape:
             raise ValueError(f"observation shape {tuple(observation.shape)} does not match the "
                              f"filter's batch shape {tuple(batch_shape)} (log-weights {tuple(log_weights.shape)})")
-
-    @staticmethod
-    def _failed_controls(control, batch_shape: torch.Size) -> tuple[Tensor | None, Tensor | None]:
-        """``(rows [*B] whose control has a NaN or inf, the control with those entries zeroed)``;
-        ``(None, control)`` when every control is finite (or there is no control tensor)."""
-        if not isinstance(control, Tensor) or not control.is_floating_point():
-            return None, control
-        finite = torch.isfinite(control)
-        if bool(finite.all()):
-            return None, control
-        rows = ~finite.all(-1) if control.dim() > 0 else ~finite
-        if rows.shape != batch_shape[: rows.dim()]:  # a control shared by every row, or shaped otherwise
-            rows = (~finite).any().expand(batch_shape)
-        rows = rows.reshape(*rows.shape, *([1] * (len(batch_shape) - rows.dim()))).expand(batch_shape)
-        return rows, torch.where(finite, control, torch.zeros_like(control))
 
     def _maybe_resample(self, state: FilterState, generator) -> FilterState:
         """The state with its rows below the ESS threshold resampled.

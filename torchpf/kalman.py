@@ -20,6 +20,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
+from torchpf.filter import failed_controls
 from torchpf.models import AdditiveGaussianDynamics, GaussianObservation
 
 
@@ -55,13 +56,29 @@ def check_model(model: nn.Module) -> None:
 class KalmanFilter(nn.Module):
     """Kalman filter (EKF where the observation is nonlinear) for a :class:`StateSpaceModel`.
 
-    Raises ``ValueError`` at construction when the model cannot be Kalman-filtered (see :func:`check_model`).
+    Args:
+        model: the state-space model (see :func:`check_model` for what it must give).
+        gate: a reading is used only when its innovation's Mahalanobis distance ``sqrt(r^T S^-1 r)`` is at
+            most ``gate`` (a chi-square gate on ``r^T S^-1 r`` at ``gate^2``; the default 7 is a tail
+            probability of ~3e-12 for one dimension); ``None``: no gate. A reading that fails it, or whose
+            innovation or distance is not finite (NaN, inf, or so large it overflows), is skipped: the row keeps
+            its predicted mean and covariance, adds nothing to its evidence and counts one collapse; where
+            the prior is drawn around a reading (``prior.uses_observation``, as the car's per-radar model's
+            is), a finite reading that fails the gate starts the row afresh from that prior instead.
+
+    A control that is not finite keeps the row's mean and covariance and counts one collapse; a control of
+    another floating dtype is cast to the state's (as the particle filter promotes). Raises ``ValueError`` at
+    construction when the model cannot be Kalman-filtered (see :func:`check_model`).
     """
 
-    def __init__(self, model: nn.Module):
+    def __init__(self, model: nn.Module, gate: float | None = 7.0):
         super().__init__()
         check_model(model)
+        if gate is not None and (isinstance(gate, bool) or not isinstance(gate, (int, float))
+                                 or not math.isfinite(gate) or gate <= 0):
+            raise ValueError(f"gate must be a finite number > 0 (a Mahalanobis distance) or None, got {gate!r}")
         self.model = model
+        self.gate = None if gate is None else float(gate)
 
     def init(self, batch_shape: Sequence[int] = (), observation: Tensor | None = None,
              generator: torch.Generator | None = None) -> KalmanState:
@@ -88,10 +105,17 @@ class KalmanFilter(nn.Module):
 
     def predict(self, state: KalmanState, control: Tensor | None = None) -> KalmanState:
         dyn = self.model.dynamics
+        if isinstance(control, Tensor) and control.is_floating_point():
+            control = control.to(state.mean.dtype)
+        failed, control = failed_controls(control, state.log_evidence.shape)
         jac = dyn.jacobian(state.mean, control)
         mean = dyn.mean(state.mean, control)
         cov = jac @ state.cov @ jac.mT + dyn.covariance(control).to(mean)
-        return state._replace(mean=mean, cov=cov)
+        if failed is None:
+            return state._replace(mean=mean, cov=cov)
+        keep = failed.unsqueeze(-1)
+        return KalmanState(torch.where(keep, state.mean, mean), torch.where(keep.unsqueeze(-1), state.cov, cov),
+                           state.log_evidence, state.collapses + failed.long())
 
     def update(self, state: KalmanState, observation: Tensor) -> KalmanState:
         obs = self.model.observation
@@ -105,19 +129,34 @@ class KalmanFilter(nn.Module):
         chol = torch.linalg.cholesky(s)
         # K = P H^T S^-1
         gain = torch.cholesky_solve(h @ state.cov, chol).mT
-        finite = torch.isfinite(innov).all(-1)
-        innov_safe = torch.where(finite.unsqueeze(-1), innov, torch.zeros_like(innov))
+        seen = torch.isfinite(innov).all(-1)
+        innov_safe = torch.where(seen.unsqueeze(-1), innov, torch.zeros_like(innov))
+        sol = torch.cholesky_solve(innov_safe.unsqueeze(-1), chol).squeeze(-1)
+        distance2 = (innov_safe * sol).sum(-1)                   # r^T S^-1 r: chi-square with Z dof
+        finite = seen & torch.isfinite(distance2)
+        if self.gate is not None:
+            finite = finite & (distance2 <= self.gate ** 2)
+        innov_safe = torch.where(finite.unsqueeze(-1), innov_safe, torch.zeros_like(innov_safe))
+        distance2 = torch.where(finite, distance2, torch.zeros_like(distance2))
         mean = state.mean + (gain @ innov_safe.unsqueeze(-1)).squeeze(-1)
         eye = torch.eye(mean.shape[-1], dtype=mean.dtype, device=mean.device)
         ikh = eye - gain @ h
         cov = ikh @ state.cov @ ikh.mT + gain @ obs.covariance().to(z) @ gain.mT  # Joseph form
-        sol = torch.cholesky_solve(innov_safe.unsqueeze(-1), chol).squeeze(-1)
         logdet = 2.0 * torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
-        ll = -0.5 * ((innov_safe * sol).sum(-1) + logdet + z.shape[-1] * math.log(2 * math.pi))
+        ll = -0.5 * (distance2 + logdet + z.shape[-1] * math.log(2 * math.pi))
         m = finite.unsqueeze(-1)
-        return KalmanState(torch.where(m, mean, state.mean), torch.where(m.unsqueeze(-1), cov, state.cov),
-                           state.log_evidence + torch.where(finite, ll, torch.zeros_like(ll)),
-                           state.collapses + (~finite).long())
+        new = KalmanState(torch.where(m, mean, state.mean), torch.where(m.unsqueeze(-1), cov, state.cov),
+                          state.log_evidence + torch.where(finite, ll, torch.zeros_like(ll)),
+                          state.collapses + (~finite).long())
+        prior = self.model.prior
+        reseed = ~finite & torch.isfinite(z).all(-1)
+        if getattr(prior, "uses_observation", False) and bool(reseed.any()):
+            # as the particle filter does: a finite reading the prediction cannot explain starts the row afresh
+            fresh_mean, fresh_cov = prior.moments(state.log_evidence.shape, observation=z)
+            r = reseed.unsqueeze(-1)
+            new = new._replace(mean=torch.where(r, fresh_mean.to(mean), new.mean),
+                               cov=torch.where(r.unsqueeze(-1), fresh_cov.to(cov), new.cov))
+        return new
 
     def step(self, state: KalmanState, observation: Tensor | None, control: Tensor | None = None,
              generator: torch.Generator | None = None) -> KalmanState:

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-LABELS = {"none": "no filter", "pf": "particle filter", "kf": "Kalman filter", "pose": "pose filter (MCL)"}
+LABELS = {"none": "no filter", "pf": "particle filter", "kf": "Kalman filter", "pose": "pose filter (MCL)",
+          "dead-reckoning": "dead reckoning", "oracle": "oracle (true readings)", "learned": "learned filter"}
 
 
 def pyplot():

@@ -251,7 +251,8 @@ def phase_metrics(cfg: dict, returns: torch.Tensor, successes: torch.Tensor) -> 
     phases = {}
     for name, lo, hi in (("early", 0, n // 3), ("late", n - n // 3, n)):
         phases[name] = {"episodes": [lo, hi], "raw": phase_stats(returns[lo:hi].numpy(), cfg["cv_zero_tol"]),
-                        "sliding_mean": phase_stats(smooth[(ends >= lo) & (ends < hi)], cfg["cv_zero_tol"]),
+                        "sliding_mean": phase_stats(smooth[(ends >= lo) & (ends < hi)], cfg["cv_zero_tol"],
+                                                     window=w),
                         "train_success_rate": successes[lo:hi].double().mean().item() if hi > lo else None}
     return phases
 

@@ -3,9 +3,11 @@
 :func:`build` reads what a reproduction saved (``OUT/units.json``: each unit's stage, run directory and
 place in its grid, and each run's ``config.json`` and ``metrics.json``) and returns the report as data:
 sections of tables (cells are numbers with their intervals), figures, and the paper's claims, each with
-the difference between the arms, its interval and the verdict of :func:`trainers.stats.verdict`.
-:func:`render` turns that into markdown; :func:`write` draws the figures and writes ``REPORT.md`` and
-``report.json``. Redraw a report from saved runs with ``python -m trainers.report OUT``.
+its test (the difference between the arms with its interval, an equivalence test, or Fisher's exact test
+on counts), its raw p-value, that p Holm-adjusted over every claim of the report that carries one, and the
+verdict on the adjusted p (:func:`trainers.stats.verdict`). :func:`render` turns that into markdown;
+:func:`write` draws the figures and writes ``REPORT.md`` and ``report.json``. Redraw a report from saved
+runs with ``python -m trainers.report OUT``.
 """
 
 from __future__ import annotations
@@ -24,8 +26,22 @@ from trainers.plots import LABELS
 from trainers.rundir import RunDir, RunError, atomic_write_text, json_ready, read_json, write_json
 
 PROG = "python -m trainers.report"
-ARMS = ("none", "kf", "pf", "pose")
+ARMS = ("none", "dead-reckoning", "kf", "pf", "pose", "learned", "oracle")
 STAGES = ("qtable", "sweep", "neat", "dqn")
+CARS = ("deterministic", "actuation")  # a NEAT unit without "car" in its meta ran the deterministic car
+CAR_TEXT = {"deterministic": "deterministic car", "actuation": "car with actuation noise"}
+NEAT_FILTERS = {"pf": "the per-radar particle filter", "pose": "the pose filter (MCL)", "kf": "the Kalman filter",
+                "learned": "the learned filter"}  # each tested against no filter; "oracle" is the bound, untested
+
+ALPHA = 0.05  # the family-wise error rate of the report's claims, held by Holm's adjustment over all of them
+# "PF and KF are level" on Q-learning's greedy success: equivalent within 2 percentage points. Filtering itself
+# moves greedy success by tens of points (34 in the paper's Table 2), so a gap under 2 changes no conclusion about
+# it; and 2 points is about four times the Wilson half-width of one run's evaluation (2000 episodes near 99 %
+# success), so the margin is set by what matters, not by what one evaluation can resolve.
+PF_KF_MARGIN = 0.02
+# A DQN run "learned" when its final greedy success is at least 50 %: runs end bimodal (near 90 % or at 0 %), so
+# any threshold between the two modes counts the same runs, and 50 % lies halfway between them.
+LEARNED_THRESHOLD = 0.5
 
 
 # ---- cells and claims (data) -----------------------------------------------------------------
@@ -41,6 +57,12 @@ def ci(values, pct: bool = False, note: str = "", low: float | None = None) -> d
     return c
 
 
+def count_cell(k: int, n: int, what: str) -> dict:
+    """A table cell of ``k`` of ``n`` runs: the proportion with its Wilson interval, the count in the note."""
+    lo, hi = stats.wilson_interval(k, n) if n else (math.nan, math.nan)
+    return {"n": n, "mean": k / n if n else math.nan, "lo": lo, "hi": hi, "pct": True, "note": f"{k} of {n} {what}"}
+
+
 def success_cell(runs: list[dict]) -> dict:
     """Greedy success over seeds; with one seed, the Wilson interval over its evaluation episodes."""
     if len(runs) == 1:
@@ -50,29 +72,87 @@ def success_cell(runs: list[dict]) -> dict:
     return ci([r["metrics"]["eval"]["success_rate"] for r in runs], pct=True)
 
 
+def decide(c: dict, p_adjusted: float | None = None, family_size: int = 1) -> dict:
+    """``c`` with its verdict on ``p_adjusted`` (its p Holm-adjusted over a family of ``family_size`` claims; the
+    raw p, a family of one, when not given): :func:`trainers.stats.verdict` for a difference,
+    :func:`trainers.stats.equivalence_verdict` for an equivalence."""
+    if c["kind"] == "equivalence":
+        v = stats.equivalence_verdict(c["equivalence"], p_adjusted, ALPHA)
+    else:
+        v = stats.verdict(c["difference"], c["higher_is_better"], p_adjusted, family_size, ALPHA)
+    return c | v | {"family_size": family_size}
+
+
+def holm_adjust(claims: list[dict]) -> int:
+    """Decide every tested claim (a ``kind``) on its p-value Holm-adjusted over all of them, in place, once every
+    section has added its claims; returns the family's size (the claims with a p-value). Claims without a test
+    (not tested, not decidable, a pipeline that runs, one combined from others) are not in the family."""
+    tested = [c for c in claims if "kind" in c]
+    adjusted = stats.holm([math.nan if c["p"] is None else c["p"] for c in tested])
+    m = int(sum(math.isfinite(q) for q in adjusted))
+    for c, q in zip(tested, adjusted):
+        c.update(decide(c, float(q), m))
+    return m
+
+
+def paired_values(a: list[dict], b: list[dict], value) -> tuple[list, list, bool]:
+    """``value(run)`` per run of each arm, and whether the arms pair: both ran the same seeds (which share their
+    env seeds), at least two; then both lists are in seed order."""
+    va, vb = [value(r) for r in a], [value(r) for r in b]
+    seeds_a, seeds_b = [r["config"]["seed"] for r in a], [r["config"]["seed"] for r in b]
+    paired = sorted(seeds_a) == sorted(seeds_b) and len(a) >= 2
+    if paired:
+        va = [va[i] for i in sorted(range(len(a)), key=lambda i: seeds_a[i])]
+        vb = [vb[i] for i in sorted(range(len(b)), key=lambda i: seeds_b[i])]
+    return va, vb, paired
+
+
 def claim(cid: str, text: str, measure: str, a: tuple[str, list[dict]], b: tuple[str, list[dict]], value,
           higher_is_better: bool = True, pct: bool = False, counts=None, low: float | None = None) -> dict:
-    """A claim "arm a beats arm b on ``value(run)``" with the difference a - b and its verdict.
+    """A claim "arm a beats arm b on ``value(run)``" with the difference a - b, its p-value and its verdict (as a
+    family of one: :func:`build` re-decides it on the Holm-adjusted p).
 
     Over seeds (paired when both arms ran the same seeds, which share their env seeds); with fewer than two
     seeds in an arm and ``counts(run) -> (successes, episodes)``, over the pooled evaluation episodes."""
     (la, ra), (lb, rb) = a, b
-    va, vb = [value(r) for r in ra], [value(r) for r in rb]
-    seeds_a, seeds_b = [r["config"]["seed"] for r in ra], [r["config"]["seed"] for r in rb]
+    va, vb, paired = paired_values(ra, rb, value)
     if min(len(ra), len(rb)) < 2 and counts is not None:
         (ka, na), (kb, nb) = [tuple(map(sum, zip(*[counts(r) for r in runs]))) for runs in (ra, rb)]
         diff, method = stats.proportion_difference(ka, na, kb, nb), "Newcombe interval over evaluation episodes"
     else:
-        paired = sorted(seeds_a) == sorted(seeds_b) and len(ra) >= 2
-        if paired:
-            order = sorted(range(len(ra)), key=lambda i: seeds_a[i]), sorted(range(len(rb)), key=lambda i: seeds_b[i])
-            va, vb = [va[i] for i in order[0]], [vb[i] for i in order[1]]
         diff = stats.difference(va, vb, paired=paired)
         method = ("paired t over seeds" if paired else "Welch t over seeds" if min(len(ra), len(rb)) >= 2
                   else "one run in an arm: no interval")
-    return {"id": cid, "claim": text, "measure": measure, "higher_is_better": higher_is_better, "pct": pct,
-            "a": {"arm": la, **ci(va, pct, low=low)}, "b": {"arm": lb, **ci(vb, pct, low=low)}, "difference": diff,
-            "method": method, **stats.verdict(diff, higher_is_better)}
+    return decide({"id": cid, "claim": text, "measure": measure, "higher_is_better": higher_is_better, "pct": pct,
+                   "a": {"arm": la, **ci(va, pct, low=low)}, "b": {"arm": lb, **ci(vb, pct, low=low)},
+                   "difference": diff, "method": method, "kind": "difference", "p": diff["p"]})
+
+
+def equivalence_claim(cid: str, text: str, measure: str, a: tuple[str, list[dict]], b: tuple[str, list[dict]],
+                      value, margin: float, pct: bool = False) -> dict:
+    """A claim "arms a and b are level on ``value(run)``": TOST within +-``margin`` over seeds (paired when both
+    arms ran the same seeds), verdict ``equivalent`` or ``not shown equivalent``."""
+    (la, ra), (lb, rb) = a, b
+    va, vb, paired = paired_values(ra, rb, value)
+    test = stats.tost(va, vb, margin, paired=paired, alpha=ALPHA)
+    method = ("paired t over seeds" if paired else "Welch t over seeds" if min(len(ra), len(rb)) >= 2
+              else "one run in an arm: no test")
+    return decide({"id": cid, "claim": text, "measure": measure, "pct": pct, "a": {"arm": la, **ci(va, pct)},
+                   "b": {"arm": lb, **ci(vb, pct)}, "equivalence": test, "method": method, "kind": "equivalence",
+                   "p": test["p"]})
+
+
+def learned_claim(cid: str, text: str, a: tuple[str, list[dict]], b: tuple[str, list[dict]], learned) -> dict:
+    """A claim "arm a learns in more runs than arm b": the runs with ``learned(run)`` counted per arm and compared
+    by Fisher's exact test (the difference of proportions with Newcombe's interval beside it)."""
+    (la, ra), (lb, rb) = a, b
+    (ka, na), (kb, nb) = [(sum(bool(learned(r)) for r in runs), len(runs)) for runs in (ra, rb)]
+    diff = stats.fisher_exact(ka, na, kb, nb)
+    return decide({"id": cid, "claim": text, "measure": f"runs that learned (final greedy success >= "
+                   f"{LEARNED_THRESHOLD:.0%})", "higher_is_better": True, "pct": True,
+                   "a": {"arm": la, **count_cell(ka, na, "runs learned")},
+                   "b": {"arm": lb, **count_cell(kb, nb, "runs learned")}, "difference": diff,
+                   "method": "Fisher's exact test on the runs that learned", "kind": "difference", "p": diff["p"]})
 
 
 def not_tested(cid: str, text: str, why: str) -> dict:
@@ -106,7 +186,7 @@ def load_units(out: Path) -> list[dict]:
 
 
 def by_arm(records: list[dict], stage: str, **meta) -> dict[str, list[dict]]:
-    """Finished runs of ``stage`` matching ``meta``, by filter (in the order none, kf, pf)."""
+    """Finished runs of ``stage`` matching ``meta``, by filter (in the order of ``ARMS``)."""
     found = [r for r in records if r["meta"].get("stage") == stage and r["metrics"] is not None
              and all(r["meta"].get(k) == v for k, v in meta.items())]
     arms = sorted({r["meta"]["filter"] for r in found}, key=lambda a: ARMS.index(a) if a in ARMS else len(ARMS))
@@ -117,7 +197,66 @@ def label(arm: str) -> str:
     return LABELS.get(arm, arm)
 
 
+def car_of(record: dict) -> str:
+    """The setting a NEAT run drove in: its car (``meta["car"]``, ``"deterministic"`` for runs from before the car
+    had a choice), then ``-<track>`` when the track is not the default one (``meta["track"]``)."""
+    car, track = record["meta"].get("car") or "deterministic", record["meta"].get("track") or "default"
+    return car if track == "default" else f"{car}-{Path(track).stem}"
+
+
+def setting_text(setting: str) -> str:
+    """``actuation-tutorial`` -> ``car with actuation noise, track tutorial``."""
+    car, _, track = setting.partition("-")
+    return CAR_TEXT.get(car, car) + (f", track {track}" if track else "")
+
+
 # ---- sections ------------------------------------------------------------------------------
+def zero_tol(run: dict) -> float:
+    """The run's ``cv_zero_tol`` (``configs/qtable.yaml``'s where its config predates the key)."""
+    return run["config"].get("cv_zero_tol", configs.load("qtable")["cv_zero_tol"])
+
+
+def cv_ok(run: dict, ph: str, kind: str) -> bool:
+    """Whether the run's CV of ``kind`` (``raw`` or ``sliding_mean``) in phase ``ph`` means anything.
+
+    The raw flag is the run's own. The sliding mean's is recomputed from its mean, std and count with the
+    effective sample size of overlapping windows (:func:`trainers.stats.cv_meaningful`): runs that flagged it
+    themselves counted each of the ~10,000 overlapping windows as an independent value, a standard error
+    about sqrt(window) times too small."""
+    s = run["metrics"]["phases"][ph][kind]
+    if kind != "sliding_mean":
+        return bool(s["cv_meaningful"])
+    if not s["n"] or s["mean"] is None or s["std"] is None:
+        return False
+    return stats.cv_meaningful(s["mean"], s["std"], s["n"], zero_tol(run), run["config"]["window"])
+
+
+def cv_claim(cid: str, text: str, measure: str, a: tuple[str, list[dict]], b: tuple[str, list[dict]], ph: str,
+             kind: str, higher_is_better: bool = True) -> dict:
+    """A claim on the CV of ``kind`` in phase ``ph``, or ``not decidable`` (with why, and both arms' CVs shown but
+    not tested) where the CV of some run of either arm is not meaningful (its mean cannot be told from zero: a CV
+    divides by it)."""
+
+    def value(r):
+        return r["metrics"]["phases"][ph][kind]["cv"]
+
+    runs = dict((a, b))
+    bad = {arm: sum(not cv_ok(r, ph, kind) for r in rs) for arm, rs in runs.items()}
+    if not any(bad.values()):
+        return claim(cid, text, measure, a, b, value, higher_is_better=higher_is_better, low=0.0)
+    first = a[1][0]
+    w = first["config"]["window"]
+    what = f"{ph} mean reward" + (f" ({w}-episode sliding mean)" if kind == "sliding_mean" else "")
+    se = (f"standard errors, counting the overlapping windows as about n / {w} independent values"
+          if kind == "sliding_mean" else "standard errors")
+    where = "; ".join(f"{label(arm)} in {k} of {len(runs[arm])} runs" for arm, k in bad.items() if k)
+    cells = {side: {"arm": arm, **ci([value(r) for r in rs], low=0.0)} for side, (arm, rs) in zip("ab", (a, b))}
+    return {"id": cid, "claim": text, "measure": measure, "higher_is_better": higher_is_better, "pct": False, **cells,
+            "verdict": "not decidable",
+            "why": f"the {what} cannot be told from zero ({where}: |mean| below {zero_tol(first):g} {se}): a CV "
+            "divides by that mean, so it measures nothing there and the claim cannot be decided on it"}
+
+
 def qtable_section(records: list[dict], claims: list[dict], headline: dict) -> dict:
     arms = by_arm(records, "qtable")
     section = {"id": "qtable", "title": "1. Q-learning on the grid (paper Tables 1-2, Figs. 1-6)", "blocks": []}
@@ -136,13 +275,16 @@ def qtable_section(records: list[dict], claims: list[dict], headline: dict) -> d
                                   f"{label(a)} {sorted(r['config']['seed'] for r in rs)}" for a, rs in arms.items())
                               + ". Early = the first third of the episodes (paper: 0-10k of 30k), late = the last "
                               "third. CV = std / |mean|; 'sliding' is the CV of the sliding mean of "
-                              f"{cfg['window']} episodes. Cells: mean [95% t interval] over seeds."})
+                              f"{cfg['window']} episodes. A CV is not meaningful where the mean is within "
+                              f"{zero_tol(next(iter(arms.values()))[0]):g} standard errors of zero; the sliding "
+                              "mean's overlapping windows are not independent, so its standard error counts about "
+                              f"n / {cfg['window']} values, not n. Cells: mean [95% t interval] over seeds."})
 
     def phase(runs, ph, kind, key):
         return [r["metrics"]["phases"][ph][kind][key] for r in runs]
 
     def cv_cell(runs, ph, kind):
-        ok = all(phase(runs, ph, kind, "cv_meaningful"))
+        ok = all(cv_ok(r, ph, kind) for r in runs)
         return ci(phase(runs, ph, kind, "cv"), note="" if ok else "mean ~ 0 in some run: CV not meaningful", low=0.0)
 
     rows = []
@@ -179,6 +321,10 @@ def qtable_section(records: list[dict], claims: list[dict], headline: dict) -> d
     headline["qtable"] = {a: {"success": success_cell(rs), "early_cv": cv_cell(rs, "early", "raw"),
                               "late_cv": cv_cell(rs, "late", "raw"),
                               "late_cv_sliding": cv_cell(rs, "late", "sliding_mean")} for a, rs in arms.items()}
+
+    def success(r):
+        return r["metrics"]["eval"]["success_rate"]
+
     if "pf" in arms and "none" in arms:
         pf, none = ("pf", arms["pf"]), ("none", arms["none"])
 
@@ -187,19 +333,24 @@ def qtable_section(records: list[dict], claims: list[dict], headline: dict) -> d
 
         claims += [
             claim("qtable.success", "Q-learning: filtering raises the success rate after training (Table 2: 66.98% "
-                  "vs 32.85%)", "greedy success rate", pf, none, lambda r: r["metrics"]["eval"]["success_rate"],
+                  "vs 32.85%)", "greedy success rate", pf, none, success,
                   pct=True, counts=lambda r: (r["metrics"]["eval"]["successes"], r["metrics"]["eval"]["episodes"])),
-            claim("qtable.late_cv", "Q-learning: filtering lowers the reward's instability late in training "
-                  "(Table 1: late CV 0.016 vs 0.20)", "late CV of the sliding mean", pf, none,
-                  ph("late", "sliding_mean", "cv"), higher_is_better=False, low=0.0),
+            cv_claim("qtable.late_cv", "Q-learning: filtering lowers the reward's instability late in training "
+                     "(Table 1: late CV 0.016 vs 0.20)", "late CV of the sliding mean", pf, none, "late",
+                     "sliding_mean", higher_is_better=False),
             claim("qtable.late_mean", "Q-learning: filtering yields higher average returns", "late mean reward",
                   pf, none, ph("late", "raw", "mean")),
             claim("qtable.convergence", "Q-learning: filtering accelerates convergence", "training success rate in "
                   "the early phase", pf, none, lambda r: r["metrics"]["phases"]["early"]["train_success_rate"],
                   pct=True),
-            claim("qtable.early_cv", "Q-learning: the unfiltered CV is the higher one early too (the paper's text; "
-                  "its table says 0.60 vs 0.69, the other way)", "early CV of the raw rewards", none, pf,
-                  ph("early", "raw", "cv"), low=0.0)]
+            cv_claim("qtable.early_cv", "Q-learning: the unfiltered CV is the higher one early too (the paper's text; "
+                     "its table says 0.60 vs 0.69, the other way)", "early CV of the raw rewards", none, pf, "early",
+                     "raw")]
+    if "pf" in arms and "kf" in arms:
+        claims.append(equivalence_claim(
+            "qtable.pf_kf_level", f"Q-learning: the particle filter and the Kalman filter are level (greedy success "
+            f"within +-{100 * PF_KF_MARGIN:g} percentage points)", "greedy success rate", ("pf", arms["pf"]),
+            ("kf", arms["kf"]), success, PF_KF_MARGIN, pct=True))
     return section
 
 
@@ -234,21 +385,41 @@ def sweep_section(records: list[dict], claims: list[dict]) -> dict:
     return section
 
 
+def neat_fitness_figure(car: str, a: float, d: float) -> str:
+    """The fitness figure of one car and noise level, relative to ``OUT`` (the deterministic car's keeps its name
+    from before the car had a choice)."""
+    return f"figures/neat_fitness-{'' if car == 'deterministic' else car + '-'}a{a:g}-d{d:g}.png"
+
+
+def neat_groups(records: list[dict]) -> list[tuple[str, float, float]]:
+    """``(car, angle noise, distance noise)`` of the finished NEAT runs, cars in the order of ``CARS``."""
+    found = {(car_of(r), r["meta"]["angle_noise"], r["meta"]["distance_noise"]) for r in records
+             if r["meta"].get("stage") == "neat" and r["metrics"] is not None}
+    def order(g):
+        car = g[0].partition("-")[0]
+        return ("-" in g[0], CARS.index(car) if car in CARS else len(CARS), *g)
+
+    return sorted(found, key=order)
+
+
 def neat_section(records: list[dict], claims: list[dict], headline: dict) -> dict:
     section = {"id": "neat", "title": "3. NEAT on the car track (paper Figs. 7-10)", "blocks": []}
-    found = [r for r in records if r["meta"].get("stage") == "neat" and r["metrics"] is not None]
-    levels = sorted({(r["meta"]["angle_noise"], r["meta"]["distance_noise"]) for r in found})
-    if not levels:
+    groups = neat_groups(records)
+    if not groups:
         section["blocks"].append({"text": "*Stage not run (or no run finished).*"})
         return section
+    found = [r for r in records if r["meta"].get("stage") == "neat" and r["metrics"] is not None]
     c, m0 = found[0]["config"], found[0]["metrics"]
     higher = f"{m0['retest']['higher']['angle_noise']:g} deg / {m0['retest']['higher']['distance_noise']:g} px"
     section["blocks"].append({"text": f"{c['generations']} generations, population {c['pop_size'] or 'of neat.ini'}, "
                               f"{c['episodes_per_genome']} episode(s) per genome, at most {c['max_steps']} steps, "
                               f"track '{c['track']}'; the particle filter is one filter per radar, the pose filter "
-                              "Monte Carlo localisation on the track. Winners re-tested over "
-                              f"{c['retest_episodes']} episodes at the training noise and at {higher}. Cells: mean "
-                              "[95% t interval] over seeds."})
+                              "Monte Carlo localisation on the track; the oracle drives from the true pose (the upper "
+                              "bound: shown, not tested). Winners re-tested over "
+                              f"{c['retest_episodes']} episodes at the training noise and at {higher}. Each claim's "
+                              "measure is the winner's re-test at the training noise: the best fitness at the last "
+                              "generation is the best of the population's noisy scores, biased upwards by that "
+                              "selection, and shown beside it only. Cells: mean [95% t interval] over seeds."})
 
     def values(key):
         return {"best": lambda r: r["metrics"]["best"], "mean": lambda r: r["metrics"]["mean"],
@@ -257,41 +428,58 @@ def neat_section(records: list[dict], claims: list[dict], headline: dict) -> dic
                 "retest_trained": lambda r: r["metrics"]["retest"]["trained"]["mean"],
                 "retest_higher": lambda r: r["metrics"]["retest"]["higher"]["mean"]}[key]
 
-    keys = ("best", "mean", "over_generations", "retest_trained", "retest_higher")
+    keys = ("retest_trained", "best", "mean", "over_generations", "retest_higher")
     rows, at = [], {}
-    for a, d in levels:
-        name = f"{a:g}/{d:g}"
-        at[(a, d)] = by_arm(records, "neat", angle_noise=a, distance_noise=d)
-        for arm, runs in at[(a, d)].items():
-            rows.append([name, label(arm), len(runs), *(ci([values(k)(r) for r in runs]) for k in keys)])
-        section["blocks"].append({"figure": f"figures/neat_fitness-a{a:g}-d{d:g}.png",
-                                  "caption": f"Mean and best fitness per generation at {a:g} deg / {d:g} px"})
-    section["blocks"].insert(1, {"title": "NEAT fitness and the winners' re-test",
-                                 "columns": ["noise (deg / px)", "filter", "seeds", "best at last generation",
-                                             "mean at last generation", "mean over generations",
-                                             "re-test, trained noise", f"re-test, {higher}"], "rows": rows})
+    for car, a, d in groups:
+        at[(car, a, d)] = by_arm([r for r in records if car_of(r) == car], "neat", angle_noise=a, distance_noise=d)
+        for arm, runs in at[(car, a, d)].items():
+            rows.append([car, f"{a:g}/{d:g}", label(arm), len(runs), *(ci([values(k)(r) for r in runs]) for k in keys)])
+        section["blocks"].append({"figure": neat_fitness_figure(car, a, d), "caption": f"Mean and best fitness per "
+                                  f"generation at {a:g} deg / {d:g} px, {setting_text(car)}"})
+    section["blocks"].insert(1, {"title": "NEAT: the winners' re-test and the fitness during training",
+                                 "columns": ["car", "noise (deg / px)", "filter", "seeds",
+                                             "re-test, trained noise (the claims' measure)",
+                                             "best at last generation (selection-biased)", "mean at last generation",
+                                             "mean over generations", f"re-test, {higher}"], "rows": rows})
     section["blocks"].append({"figure": "figures/neat_retest.png", "caption": "The winners re-tested"})
-    top = levels[-1]
-    headline["neat"] = {"level": f"{top[0]:g} deg / {top[1]:g} px", "higher": higher,
+    cars = list(dict.fromkeys(car for car, _, _ in groups))
+    top_car = "deterministic" if "deterministic" in cars else cars[0]
+    top = [g for g in groups if g[0] == top_car][-1]
+    headline["neat"] = {"level": f"{top[1]:g} deg / {top[2]:g} px", "car": top_car, "higher": higher,
                         "arms": {arm: {k: ci([values(k)(r) for r in runs]) for k in keys}
                                  for arm, runs in at[top].items()}}
-    for lv in [lv for lv in levels if lv != (0, 0)] or levels:
-        g, tag = at[lv], f"{lv[0]:g} deg / {lv[1]:g} px"
-        for arm, suffix, what in (("pf", "", "filtering"), ("pose", ".pose", "the pose filter")):
-            if arm not in g or "none" not in g:
-                continue
-            pf, none = (arm, g[arm]), ("none", g["none"])
-            claims += [claim(f"neat.mean_fitness{suffix}@{tag}", f"NEAT at {tag}: higher average fitness per "
-                             f"generation with {what}", "population mean fitness over generations", pf, none,
-                             values("over_generations")),
-                       claim(f"neat.best{suffix}@{tag}", f"NEAT at {tag}: higher best fitness with {what}",
-                             "best fitness at the last generation", pf, none, values("best")),
-                       claim(f"neat.robust{suffix}@{tag}", f"NEAT trained at {tag}: winners evolved with {what} are "
-                             f"more robust at higher noise ({higher})", "winner's mean return at the higher noise",
-                             pf, none, values("retest_higher"))]
+    trained = f"winner's mean return over {c['retest_episodes']} re-test episodes at the training noise"
+    for car in cars:
+        levels = [(a, d) for cr, a, d in groups if cr == car]
+        for lv in [lv for lv in levels if lv != (0, 0)] or levels:
+            g, tag, where = at[(car, *lv)], f"{lv[0]:g} deg / {lv[1]:g} px", f"{car}/{lv[0]:g}/{lv[1]:g}"
+            place = f"NEAT, {setting_text(car)}"
+            for arm, what in NEAT_FILTERS.items():
+                if arm not in g or "none" not in g:
+                    continue
+                ours, none = (arm, g[arm]), ("none", g["none"])
+                claims += [claim(f"neat.retest.{arm}-vs-none@{where}", f"{place}, {tag}: winners evolved with {what} "
+                                 "score higher than without a filter (re-tested at the training noise)", trained, ours,
+                                 none, values("retest_trained")),
+                           claim(f"neat.robust.{arm}-vs-none@{where}", f"{place}, trained at {tag}: winners evolved "
+                                 f"with {what} are more robust at higher noise ({higher})",
+                                 "winner's mean return at the higher noise", ours, none, values("retest_higher"))]
+            if "pose" in g and "dead-reckoning" in g:
+                actuated = car.partition("-")[0] == "actuation"
+                caveat = ("" if actuated else "; on this car dead reckoning has no actuation noise to drift "
+                          "from, so this does not test whether the pose filter helps because it filters")
+                claims.append(claim(f"neat.retest.pose-vs-dead-reckoning@{where}", f"{place}, {tag}: the pose filter "
+                                    f"beats dead reckoning (re-tested at the training noise{caveat})", trained,
+                                    ("pose", g["pose"]), ("dead-reckoning", g["dead-reckoning"]),
+                                    values("retest_trained")))
     claims.append(not_tested("neat.paths", "NEAT: smoother navigation paths with filtering",
                              "qualitative in the paper; no path-smoothness measure is computed"))
     return section
+
+
+def learned(run: dict) -> bool:
+    """Whether a DQN run learned the task: its final greedy success is at least ``LEARNED_THRESHOLD``."""
+    return run["metrics"]["success_rate"] >= LEARNED_THRESHOLD
 
 
 def dqn_section(records: list[dict], claims: list[dict]) -> dict:
@@ -304,35 +492,42 @@ def dqn_section(records: list[dict], claims: list[dict]) -> dict:
     c = next(iter(arms.values()))[0]["config"]
     section["blocks"].append({"text": f"TorchRL's collector, replay buffer and DQNLoss on the {c['env']['task']} task, "
                               f"{c['collector']['total_frames']} frames per run, {c['env']['num_envs']} envs; greedy "
-                              f"policy over {c['logging']['eval_episodes']} noisy episodes; mean [95% t interval] over "
-                              "seeds."})
-    section["blocks"].append({"title": "DQN greedy policy", "columns": ["filter", "seeds", "greedy success",
-                                                                        "greedy return", "RMSE of what the agent sees"],
-                              "rows": [[label(a), len(rs), ci([r["metrics"]["success_rate"] for r in rs], pct=True),
-                                        ci([r["metrics"]["mean_return"] for r in rs]),
-                                        ci([r["metrics"]["obs_rmse"] for r in rs], low=0.0)]
-                                       for a, rs in arms.items()]})
+                              f"policy over {c['logging']['eval_episodes']} noisy episodes. A run learned when its "
+                              f"final greedy success is at least {LEARNED_THRESHOLD:.0%}: runs end either near the top "
+                              "or at 0 %, so a mean over seeds with its t interval says little, and the arms are "
+                              "compared by how many of their runs learned (Fisher's exact test; the Wilson interval "
+                              "of that share). Return and RMSE: mean [95% t interval] over seeds."})
+    section["blocks"].append({"title": "DQN greedy policy", "columns": [
+        "filter", "seeds", f"runs that learned (final greedy success >= {LEARNED_THRESHOLD:.0%})",
+        "greedy success of each run", "greedy return", "RMSE of what the agent sees"],
+        "rows": [[label(a), len(rs), count_cell(sum(map(learned, rs)), len(rs), "runs learned"),
+                  ", ".join(number(r["metrics"]["success_rate"], pct=True)
+                            for r in sorted(rs, key=lambda r: r["config"]["seed"])),
+                  ci([r["metrics"]["mean_return"] for r in rs]), ci([r["metrics"]["obs_rmse"] for r in rs], low=0.0)]
+                 for a, rs in arms.items()]})
     section["blocks"].append({"figure": "figures/dqn_compare.png", "caption": "DQN: greedy success during training "
                               "and at the end"})
-    finished = {a: len(rs) for a, rs in arms.items()}
+    ran = "runs" if planned <= set(arms) else "did not run in every arm"
     claims.append({"id": "dqn.plugs_in", "claim": "Extension: the filter transform plugs into a stock TorchRL DQN "
-                   "pipeline", "verdict": "supported" if planned and planned <= set(arms) else "inconclusive",
-                   "why": "runs finished per filter: " + ", ".join(f"{a} {n}" for a, n in finished.items())})
+                   "pipeline (that it runs, not that it helps)", "verdict": ran,
+                   "why": "runs finished per filter: " + ", ".join(f"{label(a)} {len(rs)}" for a, rs in arms.items())
+                   + "".join(f", {label(a)} 0" for a in sorted(planned - set(arms)))
+                   + "; whether the filter helps is the next claim"})
     if "pf" in arms and "none" in arms:
-        claims.append(claim("dqn.success", "Extension: DQN with the particle filter succeeds more often than without",
-                            "greedy success rate", ("pf", arms["pf"]), ("none", arms["none"]),
-                            lambda r: r["metrics"]["success_rate"], pct=True,
-                            counts=lambda r: (r["metrics"]["successes"], r["metrics"]["episodes"])))
+        claims.append(learned_claim("dqn.learned", "Extension: DQN with the particle filter learns in more runs than "
+                                    "without", ("pf", arms["pf"]), ("none", arms["none"]), learned))
     return section
 
 
 def both_tasks(claims: list[dict]) -> dict | None:
-    """The conclusion's last claim, from the Q-learning success claim and NEAT's best fitness at the top noise."""
+    """The conclusion's last claim, from the Q-learning success claim and NEAT's primary claim for the paper's
+    per-radar filter at the top noise (on the deterministic car, the paper's, where it ran)."""
     by_id = {c["id"]: c for c in claims}
-    neat_best = [c for c in claims if c["id"].startswith("neat.best@")]
-    if "qtable.success" not in by_id or not neat_best:
+    neat = [c for c in claims if c["id"].startswith("neat.retest.pf-vs-none@")]
+    neat = [c for c in neat if c["id"].startswith("neat.retest.pf-vs-none@deterministic/")] or neat
+    if "qtable.success" not in by_id or not neat:
         return None
-    parts = [by_id["qtable.success"], neat_best[-1]]
+    parts = [by_id["qtable.success"], neat[-1]]
     verdicts = [p["verdict"] for p in parts]
     return {"id": "both_tasks", "claim": "Both tasks: a gap between filtered and unfiltered runs (state estimation "
             "is a critical component, not preprocessing)", "from": [p["id"] for p in parts],
@@ -365,6 +560,7 @@ def build(out: Path | str) -> dict:
     headline: dict = {}
     sections = [qtable_section(records, claims, headline), sweep_section(records, claims),
                 neat_section(records, claims, headline), dqn_section(records, claims)]
+    family = holm_adjust(claims)  # once, over the claims of every section
     if (combined := both_tasks(claims)) is not None:
         claims.append(combined)
     stages = []
@@ -381,7 +577,7 @@ def build(out: Path | str) -> dict:
                                         if r.get("problem") and r.get("status") != "pending"]})
     return json_ready({"scale": plan["scale"], "command": plan["command"], "written": dt.datetime.now().astimezone()
                    .isoformat(timespec="seconds"), "headline": headline, "sections": sections, "claims": claims,
-                   "stages": stages, "invocation": plan.get("invocation"), "machine": machine()})
+                   "family_size": family, "stages": stages, "invocation": plan.get("invocation"), "machine": machine()})
 
 
 # ---- figures ------------------------------------------------------------------------------
@@ -392,8 +588,9 @@ def draw_figures(out: Path | str) -> None:
     fig = out / "figures"
     fig.mkdir(exist_ok=True)
 
-    def dirs(stage, **meta):
-        return {a: [out / r["out"] for r in rs] for a, rs in by_arm(records, stage, **meta).items()}
+    def dirs(stage, among=None, **meta):
+        return {a: [out / r["out"] for r in rs] for a, rs in by_arm(records if among is None else among, stage,
+                                                                    **meta).items()}
 
     if q := dirs("qtable"):
         plots.qtable_learning_curves(q, fig / "qtable_learning_curves.png")
@@ -402,14 +599,16 @@ def draw_figures(out: Path | str) -> None:
     levels = list(dict.fromkeys(r["meta"]["level"] for r in records if r["meta"]["stage"] == "sweep"))
     if levels:
         plots.qtable_sweep({lv: dirs("sweep", level=lv) for lv in levels}, fig / "sweep.png")
-    neat = sorted({(r["meta"]["angle_noise"], r["meta"]["distance_noise"]) for r in records
-                   if r["meta"]["stage"] == "neat"})
-    for a, d in neat:
-        plots.neat_fitness(dirs("neat", angle_noise=a, distance_noise=d), fig / f"neat_fitness-a{a:g}-d{d:g}.png",
-                           title=f"NEAT with and without the filter, noise {a:g} deg / {d:g} px")
+    neat = neat_groups(records)
+    for car, a, d in neat:
+        mine = [r for r in records if car_of(r) == car]
+        plots.neat_fitness(dirs("neat", mine, angle_noise=a, distance_noise=d), out / neat_fitness_figure(car, a, d),
+                           title=f"NEAT with and without the filter, noise {a:g} deg / {d:g} px, "
+                           f"{setting_text(car)}")
     if neat:
-        plots.neat_retest({f"{a:g}/{d:g}": dirs("neat", angle_noise=a, distance_noise=d) for a, d in neat},
-                          fig / "neat_retest.png")
+        plots.neat_retest({f"{'' if car == 'deterministic' else car + ' '}{a:g}/{d:g}":
+                           dirs("neat", [r for r in records if car_of(r) == car], angle_noise=a, distance_noise=d)
+                           for car, a, d in neat}, fig / "neat_retest.png")
     if dqn := dirs("dqn"):
         plots.dqn_compare_figure(dqn, fig / "dqn_compare.png")
 
@@ -441,20 +640,38 @@ def cell(c) -> str:
 
 
 def evidence(c: dict) -> str:
-    if "difference" not in c:
+    """A claim's evidence in words: both arms, the test and its numbers (the p-values have columns of their own)."""
+    if "a" not in c:
         return c["why"]
-    d, pct = c["difference"], c["pct"]
-    text = (f"{c['measure']}: {label(c['a']['arm'])} {cell(c['a'])} vs {label(c['b']['arm'])} {cell(c['b'])}; "
-            f"difference {number(d['diff'], pct)} "
-            f"[{number(d['lo'], pct)}, {number(d['hi'], pct)}], p = {number(d['p'])} ({c['method']}; "
-            f"{'higher' if c['higher_is_better'] else 'lower'} is better)")
-    over = "episodes" if c["method"].startswith("Newcombe") else "seeds"
-    size = ("Cohen's h" if over == "episodes" else "Cohen's d of the paired differences" if d.get("paired")
+    pct = c["pct"]
+    arms = f"{c['measure']}: {label(c['a']['arm'])} {cell(c['a'])} vs {label(c['b']['arm'])} {cell(c['b'])}"
+    if "kind" not in c:  # shown, not tested
+        return f"{c['why']}; {arms}"
+    if c["kind"] == "equivalence":
+        t = c["equivalence"]
+        margin = f"{100 * t['margin']:g} percentage points" if pct else number(t["margin"])
+        return (f"{arms}; difference {number(t['diff'], pct)}, {100 * t['confidence']:.0f}% interval "
+                f"[{number(t['lo'], pct)}, {number(t['hi'], pct)}] against the margin +-{margin} "
+                f"(TOST, {c['method']}: one-sided p {number(t['p_lower'])} and {number(t['p_upper'])}, p the larger); "
+                f"n = {c['a']['n']} and {c['b']['n']} seeds")
+    d = c["difference"]
+    over = ("episodes" if c["method"].startswith("Newcombe") else "runs" if c["method"].startswith("Fisher")
+            else "seeds")
+    size = ("Cohen's h" if over != "seeds" else "Cohen's d of the paired differences" if d.get("paired")
             else "Cohen's d")
+    interval = "Newcombe interval; " if over == "runs" else ""
+    text = (f"{arms}; difference {number(d['diff'], pct)} [{number(d['lo'], pct)}, {number(d['hi'], pct)}] "
+            f"({interval}{c['method']}; {'higher' if c['higher_is_better'] else 'lower'} is better)")
     text += f"; effect size ({size}) {number(d.get('effect_size'))}; n = {c['a']['n']} and {c['b']['n']} {over}"
     if c.get("seeds_to_decide"):
-        text += f"; about {c['seeds_to_decide']} seeds per arm would decide an effect this size"
+        per, m = "runs" if over == "runs" else "seeds", max(c.get("family_size") or 1, 1)
+        text += (f"; about {c['seeds_to_decide']} {per} per arm would give 80% power for an effect this size at "
+                 f"alpha {number(ALPHA / m)} (= {ALPHA:g} / {m})")
     return text
+
+
+def p_cell(c: dict, key: str) -> str:
+    return number(c.get(key)) if "kind" in c else "-"
 
 
 def render(report: dict) -> str:
@@ -477,10 +694,12 @@ def render(report: dict) -> str:
                 cells = [cell(q[a][key]) if a in q else "-" for a in ("pf", "kf", "none")]
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
         if n := h.get("neat"):
-            for key, name in (("best", "best fitness at the last generation"),
+            for key, name in (("retest_trained", "winner's re-test at the training noise"),
+                              ("best", "best fitness at the last generation (selection-biased)"),
                               ("over_generations", "mean fitness over generations"),
                               ("retest_higher", f"winner's return at {n['higher']}")):
-                lines.append(f"| NEAT at {n['level']}: {name} | " + " | ".join(
+                car = "" if n["car"] == "deterministic" else f", {setting_text(n['car'])}"
+                lines.append(f"| NEAT at {n['level']}{car}: {name} | " + " | ".join(
                     cell(n["arms"][a][key]) if a in n["arms"] else "-" for a in ("pf", "kf", "none")) + " |")
         lines.append("")
     for s in report["sections"]:
@@ -494,12 +713,21 @@ def render(report: dict) -> str:
                 lines += [f"### {b['title']}", "", "| " + " | ".join(b["columns"]) + " |",
                           "| " + " | ".join("---" for _ in b["columns"]) + " |"]
                 lines += ["| " + " | ".join(cell(c) for c in row) + " |" for row in b["rows"]] + [""]
+    family = report.get("family_size", 0)
     lines += ["## 5. The paper's conclusions, checked", "",
-              "Each verdict comes from the 95% interval of the difference between the arms (filtered minus "
-              "unfiltered unless said otherwise): supported when it excludes 0 in the claimed direction, contradicted "
-              "when it excludes 0 the other way, inconclusive otherwise.", "", "| claim | verdict | evidence |",
-              "| --- | --- | --- |"]
-    lines += [f"| {c['claim']} | **{c['verdict']}** | {evidence(c)} |" for c in report["claims"]]
+              f"Verdicts are Holm-adjusted over the {family} claims below that carry a p-value (family-wise error "
+              f"{ALPHA:.0%}): a claim that one arm beats another (filtered against unfiltered unless said otherwise) "
+              f"is supported when its Holm-adjusted p is below {ALPHA:g} and the difference lies in the claimed "
+              f"direction, contradicted when it is below {ALPHA:g} the other way, inconclusive otherwise; a claim "
+              f"that two arms are level is a TOST equivalence test within its stated margin, equivalent when its "
+              f"Holm-adjusted p is below {ALPHA:g}. The intervals shown are the unadjusted 95% ones (90% for TOST), "
+              "so one may exclude 0 while its verdict, adjusted for the family, stays inconclusive. For an "
+              "inconclusive claim, the seeds per arm at which a t-test would reach 80% power for the observed effect "
+              "at alpha / (family size), the strictest of Holm's thresholds. Claims without a p-value (not tested, "
+              "not decidable, a pipeline that runs, one combined from others) are outside the family.", "",
+              "| claim | verdict | p | Holm-adjusted p | evidence |", "| --- | --- | --- | --- | --- |"]
+    lines += [f"| {c['claim']} | **{c['verdict']}** | {p_cell(c, 'p')} | {p_cell(c, 'p_adjusted')} | {evidence(c)} |"
+              for c in report["claims"]]
     m = report["machine"]
     lines += ["", "## 6. Machine, versions, units, wall times", "",
               f"- machine: {m['cpu']}, {m['cores']} cores, {m['platform']}",
