@@ -196,11 +196,11 @@ def test_an_interrupted_reproduction_leaves_its_record_and_a_report_of_what_fini
 
     out, real, calls = tmp_path / "cut", experiments.run_unit, []
 
-    def killed_at_the_third_unit(unit):
+    def killed_at_the_third_unit(unit, *args):
         calls.append(unit.name)
         if len(calls) == 3:
             raise KeyboardInterrupt
-        return real(unit)
+        return real(unit, *args)
 
     monkeypatch.setattr(experiments, "run_unit", killed_at_the_third_unit)
     with pytest.raises(KeyboardInterrupt):
@@ -215,3 +215,82 @@ def test_an_interrupted_reproduction_leaves_its_record_and_a_report_of_what_fini
     reproduce.main(["--scale", "tiny", "--stages", "qtable", "--out", str(out), "--quiet", "--record-only"])
     assert [u["status"] for u in units(out).values()] == ["reused", "reused"] + ["pending"] * 4
     assert "| qtable | 6 | 2 | 0 | 2 | 0 | 4 |" in (out / "REPORT.md").read_text()
+
+
+# ---- what a reproduction reuses ------------------------------------------------------------------------------
+def one_qtable_unit(out: Path, *scale: str) -> None:
+    reproduce.main([*scale, "--stages", "qtable", "--seeds", "1", "--out", str(out), "--quiet", "--workers", "0"])
+
+
+def expect_refusal(capsys, argv, *words) -> None:
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(err) == 1 and all(w in err[0] for w in words), err
+
+
+def test_a_scale_never_reuses_the_runs_of_another_scale(tmp_path, capsys):
+    out = tmp_path / "r"
+    one_qtable_unit(out, "--scale", "tiny")
+    metrics = out / "qtable" / "none-s0" / "metrics.json"
+    made = metrics.read_bytes()
+    # the paper scale's unit has other flags than the tiny run in its directory: refused, nothing run or written
+    expect_refusal(capsys, ["--stages", "qtable", "--seeds", "1", "--out", str(out), "--quiet", "--workers", "0"],
+                   "qtable/", "--episodes 150 -> (absent)", "--rerun-mismatched")
+    assert metrics.read_bytes() == made and json.loads((out / "units.json").read_text())["scale"] == "tiny"
+    # the same scale again reuses it
+    one_qtable_unit(out, "--scale", "tiny")
+    assert {u["status"] for u in units(out).values()} == {"reused"}
+
+
+def test_rerun_mismatched_runs_the_unit_again_from_scratch(tmp_path):
+    out = tmp_path / "r"
+    one_qtable_unit(out, "--scale", "tiny")
+    reproduce.main(["--scale", "tiny", "--stages", "qtable", "--seeds", "1", "--out", str(out), "--quiet",
+                    "--workers", "0"])
+    record = json.loads((out / "qtable" / "none-s0" / "unit.json").read_text())
+    record["argv"] = [*record["argv"], "--episodes", "99"]  # as if another scale had made it
+    (out / "qtable" / "none-s0" / "unit.json").write_text(json.dumps(record))
+    reproduce.main(["--scale", "tiny", "--stages", "qtable", "--seeds", "1", "--out", str(out), "--quiet",
+                    "--workers", "0", "--rerun-mismatched"])
+    assert units(out)["qtable/none-s0"]["status"] == "done"
+    assert json.loads((out / "qtable" / "none-s0" / "config.json").read_text())["episodes"] == 150
+
+
+def test_runs_of_unknown_provenance_are_not_reused(tmp_path, capsys):
+    out = tmp_path / "r"
+    one_qtable_unit(out, "--scale", "tiny")
+    (out / "qtable" / "none-s0" / "unit.json").unlink()  # a directory some other command filled
+    expect_refusal(capsys, ["--scale", "tiny", "--stages", "qtable", "--seeds", "1", "--out", str(out), "--quiet",
+                            "--workers", "0"], "unit.json is missing")
+
+
+def test_one_out_holds_one_scale(tmp_path, capsys):
+    out = tmp_path / "r"
+    one_qtable_unit(out, "--scale", "tiny")
+    expect_refusal(capsys, ["--quick", "--stages", "sweep", "--out", str(out), "--quiet", "--workers", "0"],
+                   "stage qtable at scale 'tiny'", "'quick'")
+    from trainers import report
+
+    plan = json.loads((out / "units.json").read_text())
+    plan["units"][0]["scale"] = "quick"
+    (out / "units.json").write_text(json.dumps(plan))
+    with pytest.raises(report.RunError, match="scales"):
+        report.build(out)
+
+
+@pytest.mark.parametrize("content", ["[]", '{"scale": "tiny"}', '{"scale": "tiny", "units": [{"name": 3}]}', "{"])
+def test_a_malformed_units_record_is_one_line(tmp_path, capsys, content):
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "units.json").write_text(content)
+    expect_refusal(capsys, ["--scale", "tiny", "--stages", "qtable", "--seeds", "1", "--out", str(out), "--quiet",
+                            "--workers", "0"], "units.json")
+
+
+def test_a_failed_unit_is_reported_with_the_trainers_own_reason(tmp_path):
+    from trainers import experiments
+
+    unit = experiments.Unit("qtable/bad", "qtable", ["--episodes", "0"], tmp_path / "bad")
+    [result] = experiments.run_units([unit], progress=False, retries=0).values()
+    assert result["status"] == "failed" and "exited with 2" in result["error"] and "--episodes" in result["error"]

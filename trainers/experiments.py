@@ -20,7 +20,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from trainers.rundir import METRICS, RunDir, RunError, json_ready
+from trainers.rundir import METRICS, RunDir, RunError, json_ready, read_json, write_json
 
 TRAINERS = ("qtable", "neat", "dqn")
 
@@ -54,25 +54,90 @@ class Unit:
         return [(self.meta | {"seed": k}, self.out / f"seed-{k}") for k in self.seeds]
 
 
+UNIT_FILE = "unit.json"  # in a unit's directory: the trainer and arguments its runs were made with
+
+
+class UnitMismatch(RunError):
+    """A unit's directory holds runs made with other arguments than the unit's (another scale, other flags)."""
+
+
 def finished(unit: Unit) -> bool:
     """Whether every run of ``unit`` has finished (its ``metrics.json`` written)."""
     return all(RunDir(path).finished() for _, path in unit.runs())
 
 
-def run_unit(unit: Unit) -> dict:
+def flag_values(argv: list[str]) -> dict[str, tuple[str, ...]]:
+    """``["--a", "1", "--b", "x", "y", "--c"]`` -> ``{"--a": ("1",), "--b": ("x", "y"), "--c": ()}``."""
+    flags: dict[str, tuple[str, ...]] = {}
+    key = None
+    for word in argv:
+        if word.startswith("--"):
+            key = word
+            flags[key] = ()
+        elif key is not None:
+            flags[key] += (word,)
+    return flags
+
+
+def mismatch(unit: Unit) -> str | None:
+    """Why the runs in ``unit.out`` are not the unit's, or ``None`` when they are: ``unit.json`` records the trainer
+    and arguments the directory's runs were made with; a directory without it (or with another trainer or other
+    arguments) holds runs of unknown or other provenance, never reused as the unit's."""
+    path = unit.out / UNIT_FILE
+    if not path.is_file():
+        return f"{path} is missing: the runs in {unit.out} were not made by this unit"
+    try:
+        made = read_json(path)
+        trainer, argv = made["trainer"], made["argv"]
+        if not isinstance(trainer, str) or not isinstance(argv, list) or not all(isinstance(w, str) for w in argv):
+            raise TypeError("trainer must be a string and argv a list of strings")
+    except (RunError, KeyError, TypeError) as e:
+        return f"{path}: not a unit record ({e})"
+    if trainer != unit.trainer:
+        return f"{path}: made by trainer {trainer!r}, the unit runs {unit.trainer!r}"
+    old, new = flag_values(argv), flag_values(unit.argv)
+    differ = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+    if differ:
+        shown = "; ".join(f"{k} {' '.join(old[k]) if k in old else '(absent)'} -> "
+                          f"{' '.join(new[k]) if k in new else '(absent)'}" for k in differ[:4])
+        return f"{unit.out}: its runs were made with other flags ({shown}{'; ...' if len(differ) > 4 else ''})"
+    return None
+
+
+def refuse_mismatched(units: list[Unit]) -> None:
+    """Raise :class:`UnitMismatch` (one line: the first such unit, and how many) when any unit's directory holds
+    runs it did not make (:func:`mismatch`)."""
+    bad = [(u, why) for u in units if u.out.is_dir() and any(u.out.iterdir()) and (why := mismatch(u))]
+    if bad:
+        more = f" (and {len(bad) - 1} more units)" if len(bad) > 1 else ""
+        raise UnitMismatch(f"{bad[0][0].name}: {bad[0][1]}{more}; pass --rerun-mismatched to run them again, "
+                           "or another --out")
+
+
+def run_unit(unit: Unit, rerun_mismatched: bool = False) -> dict:
     """Run (or reuse, or resume) one unit in this process; its output goes to ``out/unit.log``. The metrics are
-    the run's, or ``{seed: metrics}`` for a unit of several seeds."""
+    the run's, or ``{seed: metrics}`` for a unit of several seeds.
+
+    Runs are reused or resumed only when ``unit.json`` says the unit made them with its own arguments (see
+    :func:`mismatch`); otherwise :class:`UnitMismatch` names the difference, or, with ``rerun_mismatched``, the
+    unit runs again from scratch over them.
+    """
     runs = [RunDir(path) for _, path in unit.runs()]
-    if finished(unit):
+    found = unit.out.is_dir() and any(unit.out.iterdir())
+    why = mismatch(unit) if found else None
+    if why is not None and not rerun_mismatched:
+        raise UnitMismatch(f"{unit.name}: {why}; pass --rerun-mismatched to run it again over them")
+    if why is None and finished(unit):
         metrics = [run.read_json(METRICS) for run in runs]
         return {"status": "reused", "error": None, "wall_s": 0.0,
                 "metrics": metrics[0] if unit.seeds is None else dict(zip(unit.seeds, metrics))}
     main = importlib.import_module(unit.module).main
     unit.out.mkdir(parents=True, exist_ok=True)
+    write_json(unit.out / UNIT_FILE, {"trainer": unit.trainer, "argv": list(unit.argv)})
     start = time.perf_counter()
     with open(unit.out / "unit.log", "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-        argv = ["--resume", str(unit.out)] if _resumable(unit, runs) else [*unit.argv, "--out", str(unit.out),
-                                                                           "--overwrite"]
+        argv = (["--resume", str(unit.out)] if why is None and _resumable(unit, runs)
+                else [*unit.argv, "--out", str(unit.out), "--overwrite"])
         print(f"$ python -m {unit.module} {' '.join(argv)}", flush=True)
         metrics = main(argv)
     return {"status": "done", "error": None, "metrics": metrics, "wall_s": time.perf_counter() - start}
@@ -89,34 +154,47 @@ def _resumable(unit: Unit, runs: list[RunDir]) -> bool:
     return all(run.has_checkpoint() for run in runs)
 
 
-def _attempt(unit: Unit, retries: int) -> dict:
+def _attempt(unit: Unit, retries: int, rerun_mismatched: bool = False) -> dict:
     errors = []
     for _ in range(retries + 1):
         try:
-            return run_unit(unit)
+            return run_unit(unit, rerun_mismatched)
+        except UnitMismatch:
+            raise
         except (Exception, SystemExit) as exc:  # a unit's failure must not stop the others
-            errors.append(_describe(exc))
+            errors.append(_describe(exc, unit))
     return {"status": "failed", "error": " | ".join(errors), "metrics": None, "wall_s": 0.0}
 
 
-def _describe(exc: BaseException) -> str:
+def _describe(exc: BaseException, unit: Unit | None = None) -> str:
     last = traceback.format_exception_only(type(exc), exc)[-1].strip()
-    return f"{type(exc).__name__}: {last}" if isinstance(exc, SystemExit) else last
+    if isinstance(exc, SystemExit):  # the trainer printed its one-line reason into the unit's log
+        return f"exited with {exc.code}: {_last_line(unit.out / 'unit.log')}" if unit is not None else last
+    return last
 
 
-def _ray_unit(unit: Unit, threads: int) -> dict:
+def _ray_unit(unit: Unit, threads: int, rerun_mismatched: bool = False) -> dict:
     """A unit inside a Ray worker: one torch thread (the worker owns one CPU), errors raised so Ray retries."""
     import torch
 
     torch.set_num_threads(threads)
     try:
-        return run_unit(unit)
+        return run_unit(unit, rerun_mismatched)
     except SystemExit as exc:  # a trainer's one-line CLI error: make it an exception Ray can retry and report
-        raise RuntimeError(f"{unit.name}: exited with {exc.code}") from None
+        raise RuntimeError(f"{unit.name}: exited with {exc.code}: {_last_line(unit.out / 'unit.log')}") from None
+
+
+def _last_line(log: Path) -> str:
+    """The last non-empty line of a unit's log (a trainer's one-line error ends it)."""
+    try:
+        lines = [line for line in log.read_text(errors="replace").splitlines() if line.strip()]
+    except OSError:
+        return "(no unit.log)"
+    return lines[-1].strip() if lines else "(unit.log is empty)"
 
 
 def run_units(units: list[Unit], workers: int = 0, address: str | None = None, progress: bool = True,
-              retries: int = 1, on_result=None) -> dict[str, dict]:
+              retries: int = 1, on_result=None, rerun_mismatched: bool = False) -> dict[str, dict]:
     """Run every unit (see the module docstring); returns ``{name: {status, error, metrics, wall_s}}``.
 
     ``workers=0`` and no ``address``: one after another in this process. Otherwise on Ray, one CPU and one
@@ -125,23 +203,30 @@ def run_units(units: list[Unit], workers: int = 0, address: str | None = None, p
     directories at the same path). A unit that raises, or whose worker process dies, is retried
     ``retries`` times and then reported as failed; the other units still run. ``on_result(unit, result)``, if
     given, is called as each unit ends (to keep a record that an interrupted run leaves behind).
+
+    Before anything runs, every unit whose directory holds runs made with other arguments (:func:`mismatch`) is
+    refused in one :class:`UnitMismatch` (naming the first and how many), unless ``rerun_mismatched``: then
+    those units run again from scratch.
     """
     names = [u.name for u in units]
     if len(set(names)) != len(names):
         raise ValueError(f"unit names must be unique, got duplicates in {names}")
     if workers < 0:
         raise ValueError(f"workers must be >= 0, got {workers!r}")
+    if not rerun_mismatched:
+        refuse_mismatched(units)
     report = on_result or (lambda unit, result: None)
     if workers == 0 and address is None:
         results = {}
         for u in tqdm(units, desc="units", unit="unit", disable=not progress):
-            results[u.name] = _attempt(u, retries)
+            results[u.name] = _attempt(u, retries, rerun_mismatched)
             report(u, results[u.name])
         return results
-    return _run_on_ray(units, workers, address, progress, retries, report)
+    return _run_on_ray(units, workers, address, progress, retries, report, rerun_mismatched)
 
 
-def _run_on_ray(units: list[Unit], workers: int, address: str | None, progress: bool, retries: int, report) -> dict:
+def _run_on_ray(units: list[Unit], workers: int, address: str | None, progress: bool, retries: int, report,
+                rerun_mismatched: bool = False) -> dict:
     import os
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
@@ -160,7 +245,7 @@ def _run_on_ray(units: list[Unit], workers: int, address: str | None, progress: 
     task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=True)(_ray_unit)
     results: dict[str, dict] = {}
     try:
-        pending = {task.remote(u, 1): u for u in units}
+        pending = {task.remote(u, 1, rerun_mismatched): u for u in units}
         with tqdm(total=len(units), desc="units", unit="unit", disable=not progress) as bar:
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1)
@@ -192,7 +277,8 @@ def finished_runs(units: list[Unit], results: dict[str, dict] | None = None) -> 
             for meta, path in u.runs() if RunDir(path).finished()]
 
 
-__all__ = ["Unit", "finished", "finished_runs", "run_unit", "run_units", "unit_metrics", "RunError"]
+__all__ = ["Unit", "UnitMismatch", "finished", "finished_runs", "mismatch", "run_unit", "run_units", "unit_metrics",
+           "RunError"]
 
 
 # ---- qtable experiments

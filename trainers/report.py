@@ -160,12 +160,35 @@ def not_tested(cid: str, text: str, why: str) -> dict:
 
 
 # ---- loading what the units saved -----------------------------------------------------------
+def read_plan(out: Path) -> dict:
+    """``OUT/units.json``, checked: ``RunError`` (one line naming the file) when it is not a reproduction's record
+    or when its units were run at more than one scale (a report never mixes scales)."""
+    path = Path(out) / "units.json"
+    plan = read_json(path)
+    try:
+        scale, units = plan["scale"], plan["units"]
+        if not isinstance(scale, str) or not isinstance(units, list):
+            raise TypeError("'scale' must be a string and 'units' a list")
+        for r in units:
+            if not (isinstance(r, dict) and isinstance(r["name"], str) and isinstance(r["out"], str)
+                    and isinstance(r["meta"], dict) and (r.get("seeds") is None or isinstance(r["seeds"], list))):
+                raise TypeError(f"unit {r.get('name') if isinstance(r, dict) else r!r} lacks name/out/meta")
+    except (KeyError, TypeError, AttributeError) as exc:
+        raise RunError(f"{path}: not a reproduction's record ({type(exc).__name__}: {exc})") from None
+    scales = sorted({r.get("scale", scale) for r in units})
+    if len(scales) > 1:
+        raise RunError(f"{path}: its units ran at the scales {scales}; a report is of one scale (run each in its "
+                       "own --out)")
+    return plan
+
+
 def load_units(out: Path) -> list[dict]:
     """``OUT/units.json``, a record per run (a unit of several seeds gives one per seed, in ``OUT/<unit>/seed-<k>``,
     sharing the unit's wall time), with each run's ``config`` and ``metrics`` (``problem``: one line, if
     unreadable)."""
+    plan = read_plan(out)
     records = []
-    for r in read_json(out / "units.json")["units"]:
+    for r in plan["units"]:
         seeds = r.get("seeds")
         if not seeds:
             records.append(r)
@@ -554,7 +577,7 @@ def machine() -> dict:
 def build(out: Path | str) -> dict:
     """The report of the reproduction in ``out``, as data (see the module docstring)."""
     out = Path(out)
-    plan = read_json(out / "units.json")
+    plan = read_plan(out)
     records = load_units(out)
     claims: list[dict] = []
     headline: dict = {}
@@ -680,7 +703,9 @@ def render(report: dict) -> str:
     if report["scale"] != "paper":
         lines += [f"**This is a `{report['scale']}` run: a reduced scale. Its numbers are NOT the paper-scale ones; "
                   "run `python -m trainers.reproduce` for those.**", ""]
-    lines += [f"Command: `{report['command']}`  ", f"Written {report['written']}.", ""]
+    units = sum(st["units"] for st in report["stages"])
+    lines += [f"Command: `{report['command']}`  ", f"Written {report['written']}; every one of its {units} runs was "
+              f"made at the `{report['scale']}` scale (each unit's directory records the flags it ran with).", ""]
     h = report["headline"]
     if h:
         lines += ["## Headline", "", "| measure | ours: particle filter | ours: Kalman filter | ours: no filter |",

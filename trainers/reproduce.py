@@ -18,8 +18,10 @@ TorchRL's DQN with the filter in the transform stack. The scales (seeds and flag
 ``configs/reproduce.yaml``.
 
 A unit that finished is reused and one with a checkpoint resumed, so an interrupted reproduction continues
-where it stopped. ``OUT/units.json`` records every unit and how it went; the report (:mod:`trainers.report`:
-``OUT/REPORT.md``, ``OUT/report.json``, ``OUT/figures/``) is rebuilt from the saved runs every time.
+where it stopped; only runs the unit itself made (``unit.json`` in its directory records its flags) are reused or
+resumed, so a scale never reuses another's runs, and one ``OUT`` holds one scale. ``OUT/units.json`` records
+every unit and how it went; the report (:mod:`trainers.report`: ``OUT/REPORT.md``, ``OUT/report.json``,
+``OUT/figures/``) is rebuilt from the saved runs every time.
 """
 
 from __future__ import annotations
@@ -80,6 +82,9 @@ def build_parser(stages: list[str], scales: dict) -> cli.OneLineParser:
                         "--workers)")
     p.add_argument("--out", default="results", help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--rerun-mismatched", action="store_true",
+                   help="run again, from scratch, the units whose directory in OUT holds runs made with other flags "
+                        "(another scale); without it such a unit stops the reproduction before anything runs")
     p.add_argument("--record-only", action="store_true",
                    help="run nothing: record which units have finished in OUT and write the report of those")
     return p
@@ -111,13 +116,24 @@ def main(argv: list[str] | None = None) -> Path:
         units += stage_units(stage, out, settings, seeds)
     print(f"[reproduce] scale {scale}: {len(units)} units in stages {' '.join(args.stages)} -> {out}", flush=True)
     try:  # the stages not run now keep what an earlier invocation recorded
-        earlier = read_json(out / "units.json")["units"] if (out / "units.json").is_file() else []
-    except (RunError, KeyError, TypeError):
-        earlier = []
-    kept = [r | {"status": "earlier"} for r in earlier if r["meta"].get("stage") not in args.stages]
+        plan = read_json(out / "units.json") if (out / "units.json").is_file() else {"units": []}
+        earlier = [r | {"scale": r.get("scale", plan.get("scale"))} for r in plan["units"]]
+        kept = [r | {"status": "earlier"} for r in earlier if r["meta"].get("stage") not in args.stages]
+    except (RunError, KeyError, TypeError, AttributeError) as exc:
+        cli.fail(PROG, f"{out / 'units.json'}: not a reproduction's record ({type(exc).__name__}: {exc}); move it "
+                       "away or use another --out")
+    other = sorted({(r["meta"].get("stage"), r["scale"]) for r in kept if r["scale"] != scale})
+    if other:  # one report never mixes scales
+        cli.fail(PROG, f"--out {out} holds stage {other[0][0]} at scale {other[0][1]!r}, this invocation runs scale "
+                       f"{scale!r}: run every stage at one scale in one --out (or use another --out)")
+    if not args.rerun_mismatched:  # before anything is written
+        try:
+            experiments.refuse_mismatched(units)
+        except ValueError as exc:
+            cli.fail(PROG, exc)
     records = {u.name: {"name": u.name, "trainer": u.trainer, "out": str(u.out.relative_to(out)), "meta": u.meta,
-                        "seeds": u.seeds, "status": "pending", "error": None, "wall_s": None, "ran_s": None}
-               for u in units}
+                        "seeds": u.seeds, "scale": scale, "status": "pending", "error": None, "wall_s": None,
+                        "ran_s": None} for u in units}
     ran_before = {r["name"]: ran_s(r) for r in earlier}
     how = (None if args.record_only else f"on the Ray cluster at {address}" if address
            else f"on a local Ray with {args.workers} workers" if args.workers else "one after another in one process")
@@ -136,13 +152,13 @@ def main(argv: list[str] | None = None) -> Path:
     if args.record_only:
         results = {}
         for u in units:
-            results[u.name] = {"status": "reused" if experiments.finished(u) else "pending", "error": None,
-                               "wall_s": 0.0}
+            mine = experiments.finished(u) and experiments.mismatch(u) is None
+            results[u.name] = {"status": "reused" if mine else "pending", "error": None, "wall_s": 0.0}
             record(u, results[u.name])
     else:
         try:
-            results = experiments.run_units(units, workers=args.workers, address=address,
-                                            progress=not args.quiet, on_result=record)
+            results = experiments.run_units(units, workers=args.workers, address=address, progress=not args.quiet,
+                                            on_result=record, rerun_mismatched=args.rerun_mismatched)
         except ValueError as exc:
             cli.fail(PROG, exc)
     record()
