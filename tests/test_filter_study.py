@@ -54,3 +54,13 @@ def test_phases_lag_and_error_statistics_on_a_constructed_drive():
     assert math.isclose(out["all"]["bias_share"], (16 + (4 / 14) ** 2) / 20)
     assert out["all"]["autocorrelation"][0] < -0.9  # alternating signs
     assert out["all"]["slope"][2] == 1.0  # the front estimate is exact
+
+
+def test_a_study_runs_malformed_source_record_is_one_line(tmp_path, capsys):
+    from tests.cli_exit import expect_one_line_exit
+    from trainers import filter_study
+
+    for content in ('{"source": "nosuch"}', '{"arm": "rw"}', "[1]", "{"):
+        (tmp_path / filter_study.SOURCE_FILE).write_text(content)
+        line = expect_one_line_exit(capsys, filter_study.neat_unit, filter_study.PROG, ["--resume", str(tmp_path)])
+        assert filter_study.SOURCE_FILE in line, line

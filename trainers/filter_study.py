@@ -429,7 +429,13 @@ def neat_unit(argv: list[str]) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / SOURCE_FILE, {"source": name})
     else:
-        name, rest = read_json(Path(argv[1]) / SOURCE_FILE)["source"], argv
+        path = Path(argv[1]) / SOURCE_FILE
+        try:
+            name, rest = read_json(path)["source"], argv
+        except (RunError, KeyError, TypeError) as exc:
+            cli.fail(PROG, f"{path}: not a study run's source record ({type(exc).__name__}: {exc})")
+        if name not in SOURCES:
+            cli.fail(PROG, f"{path}: source {name!r} is not one of {sorted(SOURCES)}")
     source = SOURCES[name]
     return neat_trainer.main(rest, make_env=lambda _arm, batch_size, **car: source_env(source, batch_size, **car))
 
