@@ -10,7 +10,10 @@ An experiment on the car compares filters against the controls that tell filteri
   is this arm's gain;
 * ``pf``: the paper's filter, one particle filter per radar (:class:`envs.car_models.RadarFilterModel`);
 * ``pose``: Monte Carlo localisation on the filter's map (:class:`envs.car_models.PoseFilterModel`);
-* ``kf``: the per-radar Kalman filter under the per-radar filter's prediction.
+* ``kf``: the per-radar Kalman filter under the per-radar filter's prediction;
+* ``learned``: the per-radar particle filter with a prediction learned from recorded drives through the
+  differentiable filter (:class:`envs.car_models.LearnedRadarFilterModel`, trained by
+  ``python -m trainers.radar_model``; ``radar_model=`` names its ``model.pt``).
 
 :func:`car_env` builds the env of an arm; every env it returns writes the agent's input to
 ``observation`` and, where that is not the raw reading, keeps the raw reading in ``measurement``::
@@ -28,10 +31,10 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 
 from envs.car import CarEnv
-from envs.car_models import RadarFilterModel
+from envs.car_models import LearnedRadarFilterModel, RadarFilterModel, load_learned_dynamics
 from torchpf.transforms import KalmanFilterTransform, ParticleFilterTransform
 
-ARMS = ("none", "oracle", "dead-reckoning", "pf", "pose", "kf")
+ARMS = ("none", "oracle", "dead-reckoning", "pf", "pose", "kf", "learned")
 
 
 class TrueReadings(Transform):
@@ -56,12 +59,20 @@ class TrueReadings(Transform):
         return observation_spec
 
 
-def car_env(arm: str, batch_size, **car_kwargs) -> EnvBase:
+def car_env(arm: str, batch_size, radar_model=None, **car_kwargs) -> EnvBase:
     """A :class:`envs.car.CarEnv` of ``batch_size`` cars (``car_kwargs``: its constructor's) whose
-    ``observation`` is ``arm``'s input (one of :data:`ARMS`)."""
+    ``observation`` is ``arm``'s input (one of :data:`ARMS`); ``radar_model``: the ``model.pt`` of the
+    ``learned`` arm (read as data only)."""
     if arm not in ARMS:
         raise ValueError(f"arm must be one of {list(ARMS)}, got {arm!r}")
+    if (arm == "learned") != (radar_model is not None):
+        raise ValueError(f"radar_model= is the learned arm's model file, and that arm needs it; got arm {arm!r} "
+                         f"with radar_model {radar_model!r}")
+    state = None if radar_model is None else load_learned_dynamics(radar_model)  # a bad file fails before the env
     env = CarEnv(batch_size=batch_size, **car_kwargs)
+    if arm == "learned":
+        model = LearnedRadarFilterModel(env, state)
+        return TransformedEnv(env, ParticleFilterTransform(model=model, num_particles=model.num_particles))
     if arm == "none":
         return env
     if arm == "oracle":

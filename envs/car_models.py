@@ -330,3 +330,213 @@ class DeadReckoningModel(StateSpaceModel, _CarControl):
 
     def output(self, estimate: Tensor) -> Tensor:
         return self.rays.predict(estimate.unsqueeze(-2)).squeeze(-2)
+
+
+# ----------------------------------------------------------------------------------------------
+# A learned per-radar prediction: the hand-written one plus a small residual fitted from recorded drives
+# ----------------------------------------------------------------------------------------------
+LEARNED_FEATURES = (*(f"map {a}" for a in ("-90", "-45", "0", "45", "90")), "own reading",
+                    *(f"radar {a}" for a in ("-90", "-45", "0", "45", "90")), "turn", "speed")
+
+
+def _learned_shapes(hidden: int) -> dict[str, tuple[int, ...]]:
+    """The keys of :class:`LearnedWallDynamics`' state dict and their shapes, for ``hidden`` units per layer."""
+    f = len(LEARNED_FEATURES)
+    return {"log_sigma": (2, 5), "max_correction": (), "feature_scale": (3,),
+            "inputs.weight": (hidden, f), "inputs.bias": (hidden,), "hidden.weight": (hidden, hidden),
+            "hidden.bias": (hidden,), "output.weight": (1, hidden), "output.bias": (1,),
+            "wall.angles": (5,), "wall.process_sigma": (5,), "wall.turn_sigma": (5,)}
+
+
+def check_learned_state(state_dict, where: str) -> int:
+    """The hidden width of a :class:`LearnedWallDynamics` state dict; ``ValueError`` (one line, starting with
+    ``where``) naming what is wrong when it is not one: not a mapping of tensors, a key missing or unexpected,
+    a shape, a dtype or a value that is not finite."""
+    if not isinstance(state_dict, dict) or not all(isinstance(k, str) for k in state_dict):
+        raise ValueError(f"{where}: expected a state dict (a mapping of names to tensors), "
+                         f"got {type(state_dict).__name__}")
+    weight = state_dict.get("inputs.weight")
+    hidden = int(weight.shape[0]) if isinstance(weight, Tensor) and weight.dim() == 2 else 0
+    expected = _learned_shapes(max(hidden, 1))
+    missing = [k for k in expected if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in expected]
+    if missing or unexpected:
+        parts = ([f"missing key {missing[0]!r}" + (f" and {len(missing) - 1} more" if len(missing) > 1 else "")]
+                 if missing else [])
+        if unexpected:
+            parts.append(f"unexpected key {unexpected[0]!r}"
+                         + (f" and {len(unexpected) - 1} more" if len(unexpected) > 1 else ""))
+        raise ValueError(f"{where}: not a LearnedWallDynamics state dict ({', '.join(parts)})")
+    for key, shape in expected.items():
+        value = state_dict[key]
+        if not isinstance(value, Tensor) or not value.is_floating_point():
+            raise ValueError(f"{where}: {key!r} must be a floating-point tensor, got {type(value).__name__}"
+                             + (f" of {value.dtype}" if isinstance(value, Tensor) else ""))
+        if tuple(value.shape) != shape:
+            raise ValueError(f"{where}: {key!r} has shape {tuple(value.shape)}, expected {shape} "
+                             f"(hidden width {hidden or 'unknown'})")
+        if not bool(torch.isfinite(value).all()):
+            raise ValueError(f"{where}: {key!r} holds NaN or infinite values")
+    if hidden < 1:
+        raise ValueError(f"{where}: 'inputs.weight' has no hidden units")
+    if not float(state_dict["max_correction"]) > 0 or not bool((state_dict["feature_scale"] > 0).all()):
+        raise ValueError(f"{where}: 'max_correction' and 'feature_scale' must be > 0")
+    return hidden
+
+
+def load_learned_dynamics(path) -> dict[str, Tensor]:
+    """The state dict of a :class:`LearnedWallDynamics` saved at ``path`` (``torch.save(dyn.state_dict())``).
+
+    Read only with ``torch.load(path, weights_only=True)``, which refuses anything but tensors and plain
+    values (a pickled object never runs); the keys, shapes and values are checked
+    (:func:`check_learned_state`). Every failure is a one-line ``ValueError`` naming the file and what is wrong.
+    """
+    import pickle
+    import re
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        found = re.search(r"GLOBAL ([\w.]+)", str(exc))
+        what = f"a pickled {found.group(1)}" if found else "not what torch.load(weights_only=True) reads"
+        raise ValueError(f"{path}: refused, it holds more than tensors and plain values ({what})") from None
+    except Exception as exc:  # garbage bytes fail inside the unpickler in many ways (IndexError, struct.error...)
+        first = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{path}: not a readable torch file ({first})") from None
+    check_learned_state(state, str(path))
+    return dict(state)
+
+
+class LearnedWallDynamics(nn.Module):
+    """:class:`LocalWallDynamics`' prediction plus a learned residual, with learned process noise: the per-radar
+    prediction fitted from recorded drives (``trainers.radar_model``) through the differentiable filter.
+
+    Same interface as :class:`LocalWallDynamics`: particles ``[*B, 5, N, 1]`` or the Kalman filter's means
+    ``[*B, 5, 1]``, ``control [*B, 5, 2]`` = (turn rad, new speed px).
+
+    ``mean = clamp(wall + max_correction * tanh(mlp(x)), 0, max_length)``, where ``wall`` is the hand-written
+    turn-aware prediction and ``mlp`` a 2-hidden-layer tanh net whose inputs ``x`` (:data:`LEARNED_FEATURES`)
+    are, for each particle: the car's 5 current estimates (the local map: each radar's mean over its
+    particles, as the hand-written prediction reads it) over the max range, the particle's own reading over
+    the max range, the radar's one-hot index, the turn over one turn step and the speed over the max speed
+    (``feature_scale`` = those three scales). The first layer is applied in parts (the map, index and
+    control once per car and radar, the own reading per particle), which is that layer on the concatenated
+    input. The output layer starts at zero, so an untrained model predicts exactly what
+    :class:`LocalWallDynamics` does.
+
+    Process noise: ``N(0, sigma^2)`` with ``sigma = exp(log_sigma[turning, radar])``, one learned value per
+    radar on straight steps and one on turning steps, starting at the hand-written ``process_sigma`` and
+    ``hypot(process_sigma, turn_sigma)``.
+
+    :meth:`jacobian` is the hand-written prediction's slope plus the residual's derivative in the particle's
+    own reading (autograd), both with the local walls held fixed, as :class:`LocalWallDynamics` defines its
+    slope; so the per-radar Kalman filter can run this prediction too (an extended Kalman filter for it).
+
+    The state dict (what ``model.pt`` holds): the net's weights, ``log_sigma [2, 5]``, ``max_correction``,
+    ``feature_scale [3]`` and the hand-written prediction's buffers (``wall.*``).
+    """
+
+    def __init__(self, angles: Tensor, max_length: float, process_sigma, turn_sigma, turn_step: float,
+                 max_speed: float, hidden: int = 32, max_correction: float = 30.0):
+        super().__init__()
+        if isinstance(hidden, bool) or not isinstance(hidden, int) or hidden < 1:
+            raise ValueError(f"hidden must be a positive int, got {hidden!r}")
+        if not (isinstance(max_correction, (int, float)) and math.isfinite(max_correction) and max_correction > 0):
+            raise ValueError(f"max_correction must be a finite number of px > 0, got {max_correction!r}")
+        if not (turn_step > 0 and max_speed > 0 and max_length > 0):
+            raise ValueError(f"turn_step, max_speed and max_length must be > 0, got {turn_step!r}, {max_speed!r}, "
+                             f"{max_length!r}")
+        self.wall = LocalWallDynamics(angles, max_length, process_sigma, turn_sigma)
+        self.max_length = float(max_length)
+        self.state_dim = 1
+        straight = self.wall.process_sigma.clone()
+        turning = torch.hypot(straight, self.wall.turn_sigma)
+        self.log_sigma = nn.Parameter(torch.stack([straight, turning]).log())      # [2, 5]: straight, turning
+        self.register_buffer("max_correction", torch.tensor(float(max_correction)))
+        self.register_buffer("feature_scale", torch.tensor([float(max_length), float(turn_step), float(max_speed)]))
+        self.inputs = nn.Linear(len(LEARNED_FEATURES), hidden)
+        self.hidden = nn.Linear(hidden, hidden)
+        self.output = nn.Linear(hidden, 1)
+        nn.init.zeros_(self.output.weight)
+        nn.init.zeros_(self.output.bias)
+
+    def residual(self, d: Tensor, local_map: Tensor, control: Tensor) -> Tensor:
+        """The correction ``[*B, 5, N]`` (px) of readings ``d [*B, 5, N]`` given the local map ``[*B, 5]`` (the
+        radars' mean readings) and ``control [*B, 5, 2]``."""
+        w = self.inputs.weight.to(d.dtype)                                   # [H, 13]
+        scale = self.feature_scale.to(d.dtype)
+        per_car = (local_map / scale[0]) @ w[:, 0:5].mT                      # [*B, H]: the map
+        per_radar = (per_car.unsqueeze(-2) + w[:, 6:11].mT                   # [*B, 5, H]: one-hot radar index
+                     + (control[..., 0:1] / scale[1]) * w[:, 11] + (control[..., 1:2] / scale[2]) * w[:, 12]
+                     + self.inputs.bias.to(d.dtype))
+        h = torch.tanh(per_radar.unsqueeze(-2) + (d / scale[0]).unsqueeze(-1) * w[:, 5])   # [*B, 5, N, H]
+        h = torch.tanh(nn.functional.linear(h, self.hidden.weight.to(d.dtype), self.hidden.bias.to(d.dtype)))
+        out = nn.functional.linear(h, self.output.weight.to(d.dtype), self.output.bias.to(d.dtype)).squeeze(-1)
+        return self.max_correction.to(d.dtype) * torch.tanh(out)
+
+    def _predict(self, d: Tensor, control: Tensor) -> Tensor:
+        """Predicted readings ``[*B, 5, N]`` of readings ``d [*B, 5, N]``."""
+        wall = self.wall._intersect(d, control)[0]
+        local_map = d.sum(-1) / float(d.shape[-1])                         # as LocalWallDynamics: d.mean(-1)
+        return (wall + self.residual(d, local_map, control)).clamp(0.0, self.max_length)
+
+    def mean(self, states: Tensor, control: Tensor) -> Tensor:
+        particles = states.dim() > control.dim()                 # [*B, 5, N, 1], else the KF's [*B, 5, 1]
+        s = self._predict(states[..., 0] if particles else states, control)
+        return s.unsqueeze(-1) if particles else s
+
+    def jacobian(self, mean: Tensor, control: Tensor) -> Tensor:
+        """``d mean / d state`` at the Kalman filter's means ``[*B, 5, 1]``: ``[*B, 5, 1, 1]``, the local walls
+        (and the net's map input) held fixed; zero where the clamp to ``[0, max_length]`` is active."""
+        fixed = mean.detach()
+        slope = self.wall.jacobian(fixed, control)[..., 0]               # [*B, 5, 1]
+        with torch.enable_grad():
+            own = fixed.clone().requires_grad_(True)
+            r = self.residual(own, fixed[..., 0], control.detach())
+            (dr,) = torch.autograd.grad(r.sum(), own)
+        wall = self.wall._intersect(fixed, control)[0]
+        inside = ((wall + r.detach()) > 0.0) & ((wall + r.detach()) < self.max_length)
+        return torch.where(inside, slope + dr, torch.zeros_like(slope)).unsqueeze(-1)
+
+    def covariance(self, control: Tensor) -> Tensor:
+        """Process noise variance ``[*B, 5, 1, 1]`` of the step ``control``: the learned straight or turning
+        sigma of each radar."""
+        turning = control[..., 0:1] != constant(0.0, control.dtype, control.device)      # [*B, 5, 1]
+        var = (2.0 * self.log_sigma).exp().to(control.dtype)                              # [2, 5]
+        return torch.where(turning, var[1][:, None], var[0][:, None]).unsqueeze(-1)
+
+    def sample(self, particles: Tensor, control: Tensor, generator=None) -> Tensor:
+        mean = self.mean(particles, control)
+        sigma = self.covariance(control).to(mean.dtype).sqrt()                # [*B, 5, 1, 1]
+        eps = rng.randn(mean.shape, generator, device=mean.device, dtype=mean.dtype)
+        return mean + sigma * eps
+
+
+class LearnedRadarFilterModel(RadarFilterModel):
+    """:class:`RadarFilterModel` (the same prior, sensor, optimal proposal, controls and 30 particles) with the
+    learned prediction :class:`LearnedWallDynamics` in place of the hand-written one.
+
+    ``state_dict``: a trained :class:`LearnedWallDynamics` state dict (as :func:`load_learned_dynamics` reads
+    it); ``None``: an untrained one (zero residual, the hand-written noise), ``hidden`` units per layer, whose
+    corrections are bounded by ``max_correction`` px. The radar angles must be this env's.
+    """
+
+    def __init__(self, env: CarEnv, state_dict: dict | None = None, hidden: int = 32, max_correction: float = 30.0):
+        super().__init__(env)
+        wall = self.dynamics
+        if state_dict is not None:
+            hidden = check_learned_state(state_dict, "LearnedRadarFilterModel state_dict")
+            max_correction = float(state_dict["max_correction"])
+        self.dynamics = LearnedWallDynamics(wall.angles, wall.max_length, wall.process_sigma, wall.turn_sigma,
+                                            env.turn, env.max_speed, hidden, max_correction)
+        if state_dict is not None:
+            angles = state_dict["wall.angles"].to(wall.angles)
+            if not torch.allclose(angles, wall.angles, atol=1e-6):
+                raise ValueError(f"LearnedRadarFilterModel state_dict: trained for radar angles "
+                                 f"{torch.rad2deg(angles).tolist()} deg, this env has "
+                                 f"{torch.rad2deg(wall.angles).tolist()}")
+            self.dynamics.load_state_dict(state_dict)

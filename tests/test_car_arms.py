@@ -11,8 +11,9 @@ import torch
 from torchrl.envs import check_env_specs
 from torchrl.envs.utils import step_mdp
 
-from envs.car import CenteringPolicy
+from envs.car import CarEnv, CenteringPolicy
 from envs.car_arms import ARMS, car_env
+from envs.car_models import LearnedRadarFilterModel
 
 
 @torch.no_grad()
@@ -34,9 +35,18 @@ def rms(errors: torch.Tensor) -> float:
     return float(errors[~errors.isnan()].square().mean().sqrt())
 
 
+@pytest.fixture(scope="module")
+def untrained_radar_model(tmp_path_factory):
+    """The ``model.pt`` of a learned prediction that has learned nothing: zero correction, the hand-written noise."""
+    path = tmp_path_factory.mktemp("radar-model") / "model.pt"
+    torch.save(LearnedRadarFilterModel(CarEnv()).dynamics.state_dict(), path)
+    return path
+
+
 @pytest.mark.parametrize("arm", ARMS)
-def test_every_arm_passes_torchrl_spec_checks_and_keeps_the_raw_reading(arm):
-    env = car_env(arm, 3, distance_noise=25.0, seed=0)
+def test_every_arm_passes_torchrl_spec_checks_and_keeps_the_raw_reading(arm, untrained_radar_model):
+    model = {"radar_model": untrained_radar_model} if arm == "learned" else {}
+    env = car_env(arm, 3, distance_noise=25.0, seed=0, **model)
     check_env_specs(env)
     td = env.rollout(4, break_when_any_done=False)
     raw = td["next", "measurement"] if arm != "none" else td["next", "observation"]
@@ -73,3 +83,24 @@ def test_dead_reckoning_starts_from_the_nominal_start_and_misses_a_random_one():
 def test_unknown_arm_is_refused_by_name():
     with pytest.raises(ValueError, match="'ukf'"):
         car_env("ukf", 2)
+
+
+def test_the_learned_arm_with_an_untrained_model_is_the_per_radar_filter(untrained_radar_model):
+    car = dict(angle_noise=10.0, distance_noise=25.0, seed=0)
+    learned = car_env("learned", 4, radar_model=untrained_radar_model, **car)
+    hand = car_env("pf", 4, **car)
+    torch.manual_seed(0)
+    a = learned.rollout(20, break_when_any_done=False)
+    torch.manual_seed(0)
+    b = hand.rollout(20, break_when_any_done=False)
+    assert torch.allclose(a["next", "observation"], b["next", "observation"], atol=1e-3)
+
+
+def test_the_learned_arm_needs_its_model_file_and_no_other_arm_takes_one(tmp_path, untrained_radar_model):
+    with pytest.raises(ValueError, match="radar_model"):
+        car_env("learned", 2)
+    with pytest.raises(ValueError, match="radar_model"):
+        car_env("pf", 2, radar_model=untrained_radar_model)
+    (tmp_path / "bad.pt").write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="bad.pt"):
+        car_env("learned", 2, radar_model=tmp_path / "bad.pt")

@@ -320,7 +320,8 @@ def qtable_sweep_units(out: Path | str, seeds: list[int] | None = None, filters:
 # ---- neat experiments
 NEAT_ARMS = {"none": ["--filter", "none"], "oracle": ["--filter", "oracle"],
              "dead-reckoning": ["--filter", "dead-reckoning"], "pf": ["--filter", "pf"],
-             "pose": ["--filter", "pf", "--pf-model", "pose"], "kf": ["--filter", "kf"]}
+             "pose": ["--filter", "pf", "--pf-model", "pose"], "kf": ["--filter", "kf"],
+             "learned": ["--filter", "pf", "--pf-model", "learned"]}  # learned: its --radar-model among the flags
 
 
 def neat_sweep_units(out: Path | str, seeds: list[int] | None = None, levels: list[list[float]] | None = None,
