@@ -11,6 +11,15 @@ map:
   start_heading: 0.0           #   sprite's top-left corner, so its centre is that plus 30 px; deg
   cache_dir: ~/.cache/torchpf/tracks   # PNG maps' built tracks (.npz), keyed by the file's bytes and these
                                # settings, so a run or a sweep builds a map once; null: no disk cache
+  cache_max_bytes: 1000000000  # cap on cache_dir's entries; each save deletes the least recently used over it.
+                               # An entry is ~5.1 bytes per map pixel (measured: 21 MB for the 2000 x 2080 map,
+                               # 82 MB at max_pixels), so 1 GB holds ~45 paper-sized maps or 12 of the largest;
+                               # null: no cap
+  max_pixels: 16000000         # largest PNG map (width x height px) that is built: a larger one is refused from
+                               # the file's header before decoding (a tiny file can hold a huge image). This
+                               # bounds the build's memory: the peak is ~95 B/px for a map 35 % road (the 2000 x
+                               # 2080 = 4.2 M px paper-sized map: +0.4 GB, 2.4 s) up to ~200 B/px for one nearly
+                               # all road, so at 16 M px +1.5 to +3.1 GB and 10-16 s (measured, one thread)
   road_color: [64, 64, 64]        # colour to_png() paints the road
   distance_cap: 80             # px; the distance field (sphere tracing) saturates here
 track:

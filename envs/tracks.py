@@ -50,9 +50,18 @@ border when each of its channels is within ``map.border_tolerance`` of the borde
 edges and JPEG noise); transparent pixels count as the border colour. The start is the car's centre:
 the tutorial stores its sprite's top-left corner, so its default ``(830, 920)`` with a 60 px sprite is
 the centre ``(860, 950)``, this loader's default (``map.start``). A map that is not one closed road
-raises a one-line ValueError naming the file and what was found. The built track is cached on disk
-(``map.cache_dir``) under a hash of the file's bytes and of every setting it depends on, as plain
-arrays (``.npz``, read without pickle); an unreadable entry is rebuilt.
+raises a one-line ValueError naming the file and what was found; so does a map of more than
+``map.max_pixels`` pixels, refused from the file's header before its pixels are decoded (a small file can
+hold a huge image, and building a map takes up to about 200 bytes of memory per pixel).
+
+The built track is cached on disk (``map.cache_dir``) under a hash of the file's bytes and of every
+setting it depends on, as plain arrays (``.npz``, read without pickle). An entry is trusted only after
+checks: the content hash stored in it at save, and the shapes, dtypes and value ranges the track needs
+(a border raster of the map's size, a distance field that is zero exactly on it, finite progress in
+``[0, length]``, ...); an entry that fails them, or cannot be read, is deleted (with a warning) and the
+track rebuilt. The folder is kept under ``map.cache_max_bytes``: using an entry touches its mtime, and
+every save deletes the least recently used entries over the cap, and temporary files that a killed
+writer left behind.
 
 Example::
 
@@ -73,6 +82,10 @@ import io
 import json
 import math
 import os
+import re
+import secrets
+import struct
+import time
 import warnings
 from pathlib import Path
 
@@ -87,7 +100,7 @@ import configs
 SQRT2 = math.sqrt(2.0)
 _STEP_MARGIN = SQRT2 + 1e-4  # the sphere-tracing bound D - sqrt(2), with a hair of float slack
 _RAY_SLACK = 2  # px the padded step table reaches beyond max_length (no ray looks further)
-CACHE_VERSION = 1  # bump when what a cache entry holds, or how it is built, changes
+CACHE_VERSION = 2  # bump when what a cache entry holds, or how it is built, changes
 
 
 @functools.lru_cache(maxsize=1)
@@ -490,16 +503,20 @@ class Track:
 
     @classmethod
     def from_png(cls, path, border_color=None, start=None, start_heading=None, centerline=None,
-                 name: str | None = None, tolerance: int | None = None, cache_dir=None) -> Track:
+                 name: str | None = None, tolerance: int | None = None, cache_dir=None,
+                 max_pixels: int | None = None) -> Track:
         """Load a hand-drawn map (PNG or any image Pillow reads; see the module docstring).
 
         ``border_color`` / ``tolerance`` default to ``map.border_color`` / ``map.border_tolerance``;
         ``start`` (the car's centre, px) / ``start_heading`` (deg) to ``map.start`` / ``map.start_heading``,
         the tutorial's start. ``centerline`` (points in driving order) is optional: without it progress is
         the geodesic distance along the road from the start line. ``cache_dir`` overrides ``map.cache_dir``
-        (``False``: no disk cache). Raises a one-line ValueError naming the file for a file that is not a
-        readable image, an empty one, no road at the start, the start's footprint on the border, a start
-        facing a wall closer than one step, two separate roads, or a road that does not close into a loop.
+        (``False``: no disk cache); ``max_pixels`` overrides ``map.max_pixels``, the largest width x height
+        built (checked from the file's header, before its pixels are decoded or the cache is read). Raises a
+        one-line ValueError naming the file for a file that is not a readable image, an empty one, one over
+        the pixel limit, no road at the start, the start's footprint on the border, a start facing a wall
+        closer than one step, two separate roads, or a road that does not close into a loop. A cache entry
+        that fails its checks is never an error: it is deleted and the track rebuilt.
         """
         mcfg = _cfg()["map"]
         color = _color(mcfg["border_color"] if border_color is None else border_color)
@@ -507,6 +524,7 @@ class Track:
         start = _pair(mcfg["start"] if start is None else start, "start")
         heading = _heading(mcfg["start_heading"] if start_heading is None else start_heading)
         line = None if centerline is None else _points(centerline, "centerline")
+        limit = _max_pixels(mcfg["max_pixels"] if max_pixels is None else max_pixels)
         path = Path(path)
         label = f"map {str(path)!r}"
         if not path.is_file():
@@ -514,14 +532,16 @@ class Track:
         data = path.read_bytes()
         if not data:
             raise ValueError(f"{label} is an empty file (0 bytes), not an image")
+        size = _image_size(data, label, limit)  # before anything is decoded, built or read from the cache
         key = _cache_key(data, color, tol, start, heading, line)
         entry = _cache_entry(mcfg["cache_dir"] if cache_dir is None else cache_dir, path, key)
-        track = _cache_load(cls, entry, key) if entry is not None else None
+        cap = _cache_cap(mcfg["cache_max_bytes"]) if entry is not None else None
+        track = _cache_load(cls, entry, key, size, start, heading) if entry is not None else None
         if track is None:
-            border = _border_mask(data, label, color, tol)
+            border = _border_mask(data, label, color, tol, limit)
             track = cls(border, line, start, heading, source=str(path))
             if entry is not None:
-                _cache_save(track, entry, key)
+                _cache_save(track, entry, key, cap)
         track.name, track.label = name or path.stem, label
         return track
 
@@ -589,16 +609,88 @@ def _tolerance(value) -> int:
     return int(value)
 
 
+def _max_pixels(value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 4:
+        raise ValueError(f"max_pixels (map.max_pixels) must be an int number of pixels >= 4, got {value!r}")
+    return int(value)
+
+
+def _cache_cap(value) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise ValueError(f"map.cache_max_bytes must be an int number of bytes >= 0, or null for no cap, got {value!r}")
+    return int(value)
+
+
 # ----------------------------------------------------------------------------------------------
 # Reading a map
 # ----------------------------------------------------------------------------------------------
-def _border_mask(data: bytes, label: str, color: np.ndarray, tolerance: int) -> np.ndarray:
-    """``[H, W]`` bool: the pixels of the image file ``data`` within ``tolerance`` of ``color`` in every
-    channel, transparent pixels blended onto ``color`` first."""
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _too_big(label: str, size: tuple[int, int] | None, limit: int, pixels: int | None = None) -> ValueError:
+    """The one-line error of a map of ``size = (width, height)`` (or, where Pillow gave only that, ``pixels``)
+    over the pixel limit: what it is, the limit, what building it would take and how to allow it."""
+    n = size[0] * size[1] if size is not None else pixels
+    what = (f"is {size[0]} x {size[1]} px = {n / 1e6:.1f} M px" if size is not None else
+            f"has {n} px = {n / 1e6:.1f} M px (Pillow's count: it gives no width x height for so many)")
+    return ValueError(f"{label} {what}, over the limit of {limit} px ({limit / 1e6:.1f} M; "
+                      f"building a map takes up to about 200 bytes of memory per pixel, {n * 200 / 2**30:.0f} GiB "
+                      "here); raise map.max_pixels in configs/car.yaml, or pass max_pixels=, to build it anyway")
+
+
+def _open_image(data: bytes, label: str, limit: int):
+    """The image file ``data`` opened lazily by Pillow (only its header is read), refused when it has more
+    than ``limit`` pixels. Pillow's own decompression-bomb warning is silenced, as this limit is the check:
+    a map within it builds; over Pillow's hard limit (twice ``PIL.Image.MAX_IMAGE_PIXELS``) Pillow refuses
+    the file before giving its size, and that is reported as over this limit, or as Pillow's when this
+    limit was raised past it."""
     from PIL import Image
 
     try:
-        with Image.open(io.BytesIO(data)) as im:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            im = Image.open(io.BytesIO(data))
+    except Image.DecompressionBombError as err:
+        found = re.search(r"\((\d+) pixels\)", str(err))
+        pixels = int(found.group(1)) if found else None
+        if pixels is None or pixels > limit:
+            raise _too_big(label, None, limit, pixels) from None
+        raise ValueError(f"{label} is within map.max_pixels ({limit} px) but over Pillow's decompression-bomb "
+                         f"limit ({err}); raise PIL.Image.MAX_IMAGE_PIXELS as well") from None
+    except Exception as err:  # Pillow raises many types for a file it cannot read
+        raise ValueError(f"{label} is not a readable image ({type(err).__name__}: {err})") from None
+    if im.size[0] * im.size[1] > limit:
+        im.close()
+        raise _too_big(label, im.size, limit)
+    return im
+
+
+def _image_size(data: bytes, label: str, limit: int) -> tuple[int, int]:
+    """``(width, height)`` of the image file ``data`` from its header, without decoding a pixel; a
+    one-line ValueError when it has more than ``limit`` pixels. A PNG's size is read straight from its
+    first chunk (IHDR), so no image library sees an oversized PNG at all; other formats go through
+    :func:`_open_image`."""
+    if data[:8] == _PNG_SIGNATURE and data[12:16] == b"IHDR" and len(data) >= 24:
+        size = struct.unpack(">II", data[16:24])
+        if size[0] * size[1] > limit:
+            raise _too_big(label, size, limit)
+        return size
+    with _open_image(data, label, limit) as im:
+        return im.size
+
+
+def _border_mask(data: bytes, label: str, color: np.ndarray, tolerance: int, max_pixels: int | None = None
+                 ) -> np.ndarray:
+    """``[H, W]`` bool: the pixels of the image file ``data`` within ``tolerance`` of ``color`` in every
+    channel, transparent pixels blended onto ``color`` first. An image of more than ``max_pixels``
+    (default ``map.max_pixels``) pixels is refused before it is decoded."""
+    limit = _max_pixels(_cfg()["map"]["max_pixels"] if max_pixels is None else max_pixels)
+    _image_size(data, label, limit)  # a PNG's header is checked before Pillow reads it
+    im = _open_image(data, label, limit)
+    try:
+        with im:
             alpha = im.mode in {"RGBA", "LA", "PA", "La", "RGBa"} or "transparency" in im.info
             img = np.asarray(im.convert("RGBA" if alpha else "RGB"))
     except Exception as err:  # Pillow raises many types for a file it cannot decode
@@ -795,6 +887,11 @@ def _geodesic_progress(border: np.ndarray, field: np.ndarray, start, heading: fl
 # ----------------------------------------------------------------------------------------------
 _ARRAYS = ("field", "arc_field", "centerline", "arc", "checkpoint_arc", "checkpoints")
 _SCALARS = ("length", "checkpoint_spacing", "arc_cell", "distance_cap", "start_heading")
+_ENTRY_FILES = frozenset(_ARRAYS + _SCALARS + ("key", "border", "shape", "start", "start_line", "digest"))
+_NOT_IN_KEY = ("cache_dir", "cache_max_bytes", "max_pixels")  # map settings that do not change a built track
+_ENTRY_NAME = re.compile(r".+-[0-9a-f]{32}\.npz")  # the names _cache_entry gives: the only files evicted
+_TEMP_NAME = re.compile(r"\..+-[0-9a-f]{32}\.npz\.\d+(-[0-9a-f]{8})?\.tmp")  # the names _cache_save writes first
+STALE_TEMP_S = 3600.0  # s: a temporary entry file older than this was left by a killed writer; a save deletes it
 
 
 def _cache_key(data: bytes, color, tolerance, start, heading, centerline) -> str:
@@ -803,7 +900,7 @@ def _cache_key(data: bytes, color, tolerance, start, heading, centerline) -> str
     settings = {"version": CACHE_VERSION, "color": [int(c) for c in color], "tolerance": tolerance,
                 "start": list(start), "heading": heading,
                 "centerline": None if centerline is None else hashlib.sha256(centerline.tobytes()).hexdigest(),
-                "map": {k: v for k, v in cfg["map"].items() if k != "cache_dir"},
+                "map": {k: v for k, v in cfg["map"].items() if k not in _NOT_IN_KEY},
                 "track": {k: v for k, v in cfg["track"].items() if k != "shapes"}, "car": cfg["car"]}
     digest = hashlib.sha256(data)
     digest.update(json.dumps(settings, sort_keys=True, default=str).encode())
@@ -816,51 +913,207 @@ def _cache_entry(cache_dir, path: Path, key: str) -> Path | None:
     return Path(os.path.expanduser(str(cache_dir))) / f"{path.stem}-{key[:32]}.npz"
 
 
-def _cache_save(track: Track, entry: Path, key: str) -> None:
+def _digest(arrays: dict) -> str:
+    """sha256 over every array's name, dtype, shape and bytes, by name: stored in an entry when it is saved
+    and recomputed when it is loaded, so an array changed, cut short or swapped since is caught."""
+    digest = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        digest.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        digest.update(a.reshape(-1).view(np.uint8))
+    return digest.hexdigest()
+
+
+def _cache_save(track: Track, entry: Path, key: str, cap: int | None = None) -> None:
+    """Write ``track`` to ``entry`` atomically (a temporary file, then ``os.replace``) with its content hash,
+    then tidy the folder (:func:`_cache_tidy`, ``cap`` bytes). A folder that cannot be written is a warning."""
     arrays = {k: getattr(track, k).numpy() for k in _ARRAYS}
     arrays.update({k: np.asarray(getattr(track, k)) for k in _SCALARS})
     arrays.update(key=np.asarray(key), border=np.packbits(track.border.numpy(), axis=None),
                   shape=np.asarray(track.border.shape), start=np.asarray(track.start),
                   start_line=np.asarray(np.zeros((0, 2)) if track.start_line is None else track.start_line.numpy()))
-    tmp = entry.with_name(f".{entry.name}.{os.getpid()}.tmp")
+    arrays["digest"] = np.asarray(_digest(arrays))
+    tmp = entry.with_name(f".{entry.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")  # unique per writer
     try:
         entry.parent.mkdir(parents=True, exist_ok=True)
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
         os.replace(tmp, entry)  # atomic: a reader never sees half an entry
     except OSError as err:
-        tmp.unlink(missing_ok=True)
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
         warnings.warn(f"could not write the track cache entry {str(entry)!r} ({err}); "
                       "set map.cache_dir to a writable folder or null", stacklevel=3)
+        return
+    _cache_tidy(entry.parent, cap)
 
 
-def _cache_load(cls, entry: Path, key: str) -> Track | None:
-    """The cached track, or ``None`` when there is none or it cannot be read as a valid entry."""
-    if not entry.is_file():
+def _cache_tidy(folder: Path, cap: int | None) -> None:
+    """Delete the temporary files of writers killed more than ``STALE_TEMP_S`` ago, then the least recently
+    used entries (oldest mtime first; loading an entry touches it) until the entries total at most ``cap``
+    bytes (``None``: no cap). Only files named as this module names them are deleted, never another file of
+    the folder; one that another process deletes meanwhile is skipped."""
+    try:
+        listing = list(os.scandir(folder))
+    except OSError:
+        return
+    now = time.time()
+    entries = []
+    for item in listing:
+        try:
+            if not item.is_file(follow_symlinks=False):
+                continue
+            if _TEMP_NAME.fullmatch(item.name):
+                if now - item.stat(follow_symlinks=False).st_mtime > STALE_TEMP_S:
+                    os.unlink(item.path)
+            elif _ENTRY_NAME.fullmatch(item.name):
+                st = item.stat(follow_symlinks=False)
+                entries.append((st.st_mtime_ns, item.name, st.st_size))
+        except OSError:  # gone meanwhile (another process tidied the folder), or not ours to delete
+            continue
+    if cap is None:
+        return
+    total = sum(size for _, _, size in entries)
+    for _, name, size in sorted(entries):
+        if total <= cap:
+            break
+        try:
+            os.unlink(folder / name)
+        except FileNotFoundError:  # another process evicted it first
+            pass
+        except OSError:
+            continue
+        total -= size
+
+
+def _cache_load(cls, entry: Path, key: str, size: tuple[int, int], start, heading) -> Track | None:
+    """The cached track of the ``size = (width, height)`` map, verified (:func:`_read_entry`), or ``None``:
+    when there is no entry, or the entry cannot be read or fails a check. Such an entry is never trusted:
+    it is deleted (with a warning) and the caller rebuilds the track. Using an entry touches its mtime, so
+    the cache evicts the least recently used first."""
+    try:
+        f = open(entry, "rb")
+    except OSError:  # none (or not readable: the save that follows warns if it cannot replace it either)
+        return None
+    with f:
+        seen = os.fstat(f.fileno())
+        try:
+            track = _read_entry(cls, f, key, size, start, heading)
+        except Exception as err:  # truncated, corrupt, poisoned or foreign: rebuild it (it is only a cache)
+            problem = " ".join(f"{type(err).__name__}: {err}".split())
+            track = None
+    if track is None:
+        _discard(entry, seen)
+        warnings.warn(f"the track cache entry {str(entry)!r} failed its checks ({problem}); deleted it, rebuilding "
+                      "the map", RuntimeWarning, stacklevel=3)
         return None
     try:
-        with np.load(entry, allow_pickle=False) as z:
-            if str(z["key"]) != key:
-                return None
-            h, w = (int(v) for v in z["shape"])
-            track = object.__new__(cls)
-            track.border = torch.from_numpy(np.unpackbits(z["border"], count=h * w).reshape(h, w).astype(bool))
-            track.height, track.width = h, w
-            for k in _ARRAYS:
-                setattr(track, k, torch.from_numpy(np.array(z[k])))
-            for k in _SCALARS:
-                setattr(track, k, z[k].item())
-            track.start = tuple(float(v) for v in z["start"])
-            line = z["start_line"]
-            track.start_line = torch.from_numpy(np.array(line)) if len(line) else None
-        if track.field.shape != (h + 2, w + 2) or track.arc_field.dim() != 2 or track.checkpoints.shape[-1:] != (2,):
-            return None
-        track._build_ray_table()
-        track._build_arc_table()
-        return track
-    except Exception:  # a truncated, corrupt or foreign file: rebuild it (it is only a cache)
-        return None
+        os.utime(entry)
+    except OSError:
+        pass
+    return track
 
+
+def _discard(entry: Path, seen: os.stat_result) -> None:
+    """Delete ``entry`` if it is still the file that was read (another process may have replaced it with a
+    good one meanwhile), and nothing if it is gone."""
+    try:
+        now = os.stat(entry)
+        if (now.st_ino, now.st_dev) == (seen.st_ino, seen.st_dev):
+            os.unlink(entry)
+    except OSError:
+        pass
+
+
+class _BadEntry(ValueError):
+    """A cache entry that a track built from its file with its settings could not hold."""
+
+
+def _need(ok, what: str) -> None:
+    if not ok:
+        raise _BadEntry(what)
+
+
+def _in_range(a: np.ndarray, low: float, high: float) -> bool:
+    """``a`` is empty or finite within ``[low, high]``, with float32 rounding of ``high`` allowed."""
+    return a.size == 0 or bool(np.isfinite(a).all() and a.min() >= low and a.max() <= high * (1 + 1e-6))
+
+
+def _read_entry(cls, f, key: str, size: tuple[int, int], start, heading) -> Track:
+    """The track in the open entry file ``f``, after checking everything it holds against what a track of
+    the ``(width, height)`` map built with these settings holds: the content hash stored at save (which
+    catches any change since), the key, and the shapes, dtypes and value ranges the track needs (which
+    catch a hash-consistent entry that a faulty writer made). Raises on the first failure."""
+    cfg = _cfg()
+    w, h = size
+    with np.load(f, allow_pickle=False) as z:
+        _need(set(z.files) == _ENTRY_FILES, f"it holds {sorted(z.files)}")
+        # what reading it allocates, from the zip's directory before any array is read (an entry is ~5 B/px)
+        stored = sum(info.file_size for info in z.zip.infolist())
+        _need(stored <= 16 * (h + 2) * (w + 2) + 2**20, f"it unpacks to {stored} bytes, too many for the map")
+        a = {k: z[k] for k in z.files}
+    _need(a["key"].shape == () and str(a["key"]) == key, "it holds another key")
+    digest = a.pop("digest")
+    _need(digest.shape == () and str(digest) == _digest(a), "its content hash does not match its arrays")
+
+    for k in _SCALARS:
+        _need(a[k].shape == () and a[k].dtype.kind in "fiu", f"{k} is not a number")
+    sc = {k: a[k].item() for k in _SCALARS}
+    shape = a["shape"]
+    _need(shape.dtype.kind in "iu" and shape.tolist() == [h, w], f"it is for a map of shape {shape.tolist()}, "
+          f"the file is {w} x {h} px")
+    packed = a["border"]
+    _need(packed.dtype == np.uint8 and packed.shape == (-(-h * w // 8),), "border is not the packed H x W raster")
+    border = np.unpackbits(packed, count=h * w).reshape(h, w).astype(bool)
+    _need(not border.all(), "border has no road")
+    cap = float(cfg["map"]["distance_cap"])
+    _need(sc["distance_cap"] == cap, "distance_cap differs from the config's")
+    length = sc["length"]
+    _need(math.isfinite(length) and length > 0, f"length {length} is not a positive number")
+    field = a["field"]
+    _need(field.dtype == np.float32 and field.shape == (h + 2, w + 2), "field is not float32 [H + 2, W + 2]")
+    _need(_in_range(field, 0.0, cap), f"field is not finite within [0, {cap:g}]")
+    _need(np.array_equal(field == 0, np.pad(border, 1, constant_values=True)), "field is not 0 exactly on the border")
+    cell = sc["arc_cell"]
+    _need(isinstance(cell, int) and cell in (int(cfg["track"]["progress_cell"]), int(cfg["track"]["arc_cell"])),
+          f"arc_cell {cell!r} is not the config's")
+    arc_field = a["arc_field"]
+    _need(arc_field.dtype == np.float32 and arc_field.shape == (-(-h // cell), -(-w // cell)),
+          "arc_field is not float32 on the map's cells")
+    known = arc_field[~np.isnan(arc_field)]
+    _need(known.size and _in_range(known, 0.0, length), "arc_field is not NaN or within [0, length]")
+    pts, arc = a["centerline"], a["arc"]
+    _need(pts.dtype == np.float32 and pts.ndim == 2 and pts.shape[1:] == (2,) and len(pts) and np.isfinite(pts).all(),
+          "centerline is not finite float32 [M, 2]")
+    _need(arc.dtype == np.float32 and arc.shape == (len(pts),) and _in_range(arc, 0.0, length),
+          "arc is not float32 [M] within [0, length]")
+    points, along = a["checkpoints"], a["checkpoint_arc"]
+    _need(points.dtype == np.float32 and points.ndim == 2 and points.shape[1:] == (2,) and len(points)
+          and np.isfinite(points).all(), "checkpoints are not finite float32 [K, 2]")
+    _need(along.dtype == np.float32 and along.shape == (len(points),) and _in_range(along, 0.0, length),
+          "checkpoint_arc is not float32 [K] within [0, length]")
+    _need(math.isclose(sc["checkpoint_spacing"] * len(points), length, rel_tol=1e-9),
+          "checkpoint_spacing times the checkpoints is not the lap")
+    _need(a["start"].shape == (2,) and tuple(a["start"].tolist()) == tuple(start) and sc["start_heading"] == heading,
+          "its start differs from the one asked for")
+    line = a["start_line"]
+    _need(line.dtype.kind == "f" and line.shape in {(0, 2), (2, 2)} and np.isfinite(line).all(),
+          "start_line is not finite [2, 2] or empty")
+
+    track = object.__new__(cls)
+    track.border = torch.from_numpy(border)
+    track.height, track.width = h, w
+    for k in _ARRAYS:
+        setattr(track, k, torch.from_numpy(a[k]))
+    for k in _SCALARS:
+        setattr(track, k, sc[k])
+    track.start = tuple(float(v) for v in a["start"])
+    track.start_line = torch.from_numpy(line) if len(line) else None
+    track._build_ray_table()  # the ray table is never stored: it is derived from the checked field
+    track._build_arc_table()
+    return track
 
 
 # ----------------------------------------------------------------------------------------------

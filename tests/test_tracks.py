@@ -6,6 +6,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import struct
+import time
+import warnings
+import zlib
 
 import numpy as np
 import pytest
@@ -367,6 +372,21 @@ def test_centerline_is_still_an_option(maps):
     assert track.start_line is None
 
 
+def assert_same_track(got: Track, want: Track) -> None:
+    """Every attribute equal: tensors in dtype and value (NaN equal to NaN), the rest in type and value."""
+    assert got.__dict__.keys() == want.__dict__.keys()
+    for k, v in want.__dict__.items():
+        w = got.__dict__[k]
+        if isinstance(v, torch.Tensor):
+            assert v.dtype == w.dtype and np.array_equal(v.numpy(), w.numpy(), equal_nan=True), k
+        else:
+            assert type(v) is type(w) and v == w, k
+
+
+def no_build(*args, **kwargs):
+    raise AssertionError("built again")
+
+
 def test_disk_cache(maps, tmp_path, monkeypatch):
     path, _, start, heading = maps["small"]
     built = Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path)
@@ -375,19 +395,10 @@ def test_disk_cache(maps, tmp_path, monkeypatch):
     with np.load(entries[0], allow_pickle=False) as z:  # plain arrays, no pickle
         assert z["field"].shape == (built.height + 2, built.width + 2)
 
-    def no_build(*args, **kwargs):
-        raise AssertionError("built again")
-
     with monkeypatch.context() as mp:
         mp.setattr(tracks, "_geodesic_progress", no_build)
         cached = Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path)
-        assert cached.__dict__.keys() == built.__dict__.keys()
-        for k, v in built.__dict__.items():
-            w = cached.__dict__[k]
-            if isinstance(v, torch.Tensor):
-                assert v.dtype == w.dtype and np.array_equal(v.numpy(), w.numpy(), equal_nan=True), k
-            else:
-                assert type(v) is type(w) and v == w, k
+        assert_same_track(cached, built)
         # another start, or another file content, is another entry
         with pytest.raises(AssertionError, match="built again"):
             Track.from_png(path, start=(600.0, 420.0), start_heading=heading, cache_dir=tmp_path)
@@ -400,10 +411,232 @@ def test_disk_cache(maps, tmp_path, monkeypatch):
     # a corrupt entry is rebuilt (and rewritten), not a crash
     for garbage in (b"PK\x03\x04 not a zip", entries[0].read_bytes()[:5000]):
         entries[0].write_bytes(garbage)
-        again = Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path)
+        with pytest.warns(RuntimeWarning, match="failed its checks"):
+            again = Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path)
         assert np.array_equal(again.arc_field.numpy(), built.arc_field.numpy(), equal_nan=True)
         with np.load(entries[0], allow_pickle=False) as z:
             assert str(z["key"])
+
+
+def rewrite_entry(entry, rehash: bool = False, **arrays) -> None:
+    """Replace arrays of the cache entry ``entry`` in place (same file name, same key). ``rehash``: store the
+    content hash of the new arrays too, as a faulty writer would, so only the value checks can catch it."""
+    with np.load(entry, allow_pickle=False) as z:
+        stored = {k: z[k] for k in z.files}
+    stored.update(arrays)
+    if rehash:
+        del stored["digest"]
+        stored["digest"] = np.asarray(tracks._digest(stored))
+    with open(entry, "wb") as f:
+        np.savez(f, **stored)
+
+
+def only_entry(folder):
+    (entry,) = folder.glob("*.npz")
+    return entry
+
+
+def poisons(z):
+    """name -> (arrays to write over the entry's, whether the hash is recomputed, the check that must fail)."""
+    field, shape = z["field"], z["shape"]
+    nan_field = field.copy()
+    nan_field[5, 5] = np.nan
+    return {
+        # the distance field the rays are cast on, all zeros: every ray would read 0
+        "zero rays": ({"field": np.zeros_like(field)}, False, "content hash"),
+        "zero rays, hash made to match": ({"field": np.zeros_like(field)}, True, "field is not 0 exactly"),
+        "NaN in the field": ({"field": nan_field}, True, "field is not finite"),
+        "field of the wrong shape": ({"field": field[:-1]}, True, "field is not float32"),
+        "field as float64": ({"field": field.astype(np.float64)}, True, "field is not float32"),
+        "progress out of range": ({"arc_field": np.abs(z["arc_field"]) + 1e6}, True, "arc_field"),
+        "progress on the wrong cells": ({"arc_field": z["arc_field"][:, :-1]}, True, "arc_field"),
+        "a raster of another map": ({"shape": shape + 1}, True, "map of shape"),
+        "a border cut short": ({"border": z["border"][:-1]}, True, "border"),
+        "no checkpoints": ({"checkpoints": z["checkpoints"][:0], "checkpoint_arc": z["checkpoint_arc"][:0]}, True,
+                           "checkpoints"),
+        "another start": ({"start": z["start"] + 1.0}, True, "start"),
+        "another key": ({"key": np.asarray("0" * 64)}, True, "another key"),
+        "a pickled array": ({"arc": np.array([object()] * 3, dtype=object)}, False, "pickle"),
+    }
+
+
+POISONS = list(poisons({k: np.zeros((8, 8), dtype=np.float32) for k in
+                        ("field", "shape", "arc_field", "border", "checkpoints", "checkpoint_arc", "start")}))
+
+
+@pytest.mark.parametrize("poison", POISONS)
+def test_a_poisoned_cache_entry_is_detected_and_rebuilt(maps, tmp_path, monkeypatch, poison):
+    # an entry under the right key and file name whose contents are wrong is never trusted: it is deleted
+    # and the track rebuilt, equal to a fresh build, and the rewritten entry is good again
+    path, _, start, heading = maps["ring"]
+    fresh = Track.from_png(path, start=start, start_heading=heading, cache_dir=False)
+    Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path)
+    entry = only_entry(tmp_path)
+    with np.load(entry, allow_pickle=False) as z:
+        arrays, rehash, check = poisons(z)[poison]
+    rewrite_entry(entry, rehash=rehash, **arrays)
+    with pytest.warns(RuntimeWarning, match=f"failed its checks .*{check}"):
+        again = Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path)
+    assert_same_track(again, fresh)
+    assert only_entry(tmp_path) == entry
+    monkeypatch.setattr(tracks, "_geodesic_progress", no_build)
+    assert_same_track(Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path), fresh)
+
+
+@pytest.mark.parametrize("cut", ["empty", "first 100 bytes", "half", "all but the last byte", "random bytes"])
+def test_a_truncated_or_garbage_cache_entry_is_rebuilt(maps, tmp_path, cut):
+    path, _, start, heading = maps["ring"]
+    fresh = Track.from_png(path, start=start, start_heading=heading, cache_dir=False)
+    Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path)
+    entry = only_entry(tmp_path)
+    data = entry.read_bytes()
+    entry.write_bytes({"empty": b"", "first 100 bytes": data[:100], "half": data[:len(data) // 2],
+                       "all but the last byte": data[:-1],
+                       "random bytes": np.random.default_rng(0).bytes(len(data))}[cut])
+    with pytest.warns(RuntimeWarning, match="failed its checks"):
+        again = Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path)
+    assert_same_track(again, fresh)
+    assert entry.read_bytes()[:2] == b"PK" and entry.stat().st_size == len(data)  # rewritten whole
+
+
+def test_the_cache_evicts_the_least_recently_used_entries_over_its_cap(maps, tmp_path, monkeypatch):
+    path, _, (x, y), heading = maps["small"]
+    mp = tracks._cfg()["map"]
+    monkeypatch.setitem(mp, "cache_dir", str(tmp_path))
+    starts = {name: (x + dx, y) for name, dx in (("a", 0.0), ("b", 10.0), ("c", 20.0), ("d", 30.0))}
+    # files that are not entries are never deleted, nor counted: an .npz of another name, other files
+    foreign = [tmp_path / "notes.npz", tmp_path / "small.npz", tmp_path / "readme.txt"]
+    for f in foreign:
+        f.write_bytes(b"x" * 1000)
+        os.utime(f, (1.0, 1.0))  # older than any entry
+    entry = {}
+    for name in ("a", "b"):
+        Track.from_png(path, start=starts[name], start_heading=heading)
+        (entry[name],) = set(tmp_path.glob("small-*.npz")) - set(entry.values())
+    os.utime(entry["a"], (1000.0, 1000.0))
+    os.utime(entry["b"], (2000.0, 2000.0))
+    size = max(e.stat().st_size for e in entry.values())
+    monkeypatch.setitem(mp, "cache_max_bytes", int(2.5 * size))  # room for two entries
+    # using a makes it the most recently used, so b goes when c is saved
+    with monkeypatch.context() as m:
+        m.setattr(tracks, "_geodesic_progress", no_build)
+        Track.from_png(path, start=starts["a"], start_heading=heading)
+    Track.from_png(path, start=starts["c"], start_heading=heading)
+    (entry["c"],) = set(tmp_path.glob("small-*.npz")) - set(entry.values())
+    assert entry["a"].exists() and not entry["b"].exists() and entry["c"].exists()
+    assert all(f.exists() for f in foreign)
+    # an entry that another process deletes while a save tidies the folder is skipped, not an error
+    os.utime(entry["a"], (1000.0, 1000.0))
+    scandir = os.scandir
+
+    def racing_scandir(folder):
+        listing = list(scandir(folder))
+        entry["a"].unlink()  # gone after it was listed, before it is looked at
+        return listing
+
+    with monkeypatch.context() as m:
+        m.setattr(tracks.os, "scandir", racing_scandir)
+        Track.from_png(path, start=starts["d"], start_heading=heading)
+    entries = list(tmp_path.glob("small-*.npz"))
+    assert len(entries) == 2 and entry["c"] in entries
+    assert sum(e.stat().st_size for e in entries) <= 2.5 * size
+    assert all(f.exists() for f in foreign)
+    # a cap smaller than one entry keeps none; null is no cap; a cap that is not a byte count is an error
+    monkeypatch.setitem(mp, "cache_max_bytes", 0)
+    Track.from_png(path, start=(x + 40.0, y), start_heading=heading)
+    assert not list(tmp_path.glob("small-*.npz")) and all(f.exists() for f in foreign)
+    monkeypatch.setitem(mp, "cache_max_bytes", None)
+    for dx in (40.0, 50.0):
+        Track.from_png(path, start=(x + dx, y), start_heading=heading)
+    assert len(list(tmp_path.glob("small-*.npz"))) == 2
+    for bad in (-1, 1.5, "1 GB"):
+        monkeypatch.setitem(mp, "cache_max_bytes", bad)
+        with pytest.raises(ValueError, match="map.cache_max_bytes"):
+            Track.from_png(path, start=(x, y), start_heading=heading)
+
+
+def test_stale_temporary_entry_files_are_deleted_on_the_next_save(maps, tmp_path):
+    path, _, start, heading = maps["ring"]
+    hexes = "0123456789abcdef" * 2
+    old = time.time() - 2 * tracks.STALE_TEMP_S
+    stale = [tmp_path / f".ring-{hexes}.npz.4242-deadbeef.tmp", tmp_path / f".small-{hexes}.npz.17.tmp"]
+    live = tmp_path / f".ring-{hexes[::-1]}.npz.4343-cafef00d.tmp"  # a writer that is still writing
+    foreign = [tmp_path / ".notes.tmp", tmp_path / f"ring-{hexes}.npz.1.tmp"]
+    for f in stale + foreign + [live]:
+        f.write_bytes(b"partial")
+        if f is not live:
+            os.utime(f, (old, old))
+    Track.from_png(path, start=start, start_heading=heading, cache_dir=tmp_path)
+    assert not any(f.exists() for f in stale)
+    assert live.exists() and all(f.exists() for f in foreign)
+    assert len(list(tmp_path.glob("ring-*.npz"))) == 1
+    assert sorted(tmp_path.glob(".*.tmp")) == sorted([live, foreign[0]])  # the save left no temporary file
+
+
+def png_header(path, width: int, height: int, rows: bool = False):
+    """A 1-bit palette PNG of ``width x height`` px, all one colour: a complete, valid image (``rows``; its
+    zeros compress to about 1 KB per 10 M px) or just its header (IHDR then IEND, no pixel data)."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    out = [b"\x89PNG\r\n\x1a\n", chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 1, 3, 0, 0, 0)),
+           chunk(b"PLTE", bytes([255, 255, 255, 0, 0, 0]))]
+    if rows:
+        pack = zlib.compressobj(9)
+        line = bytes(1 + -(-width // 8))  # filter byte 0, then the row's bits
+        out.append(chunk(b"IDAT", b"".join(pack.compress(line) for _ in range(height)) + pack.flush()))
+    out.append(chunk(b"IEND", b""))
+    path.write_bytes(b"".join(out))
+    return path
+
+
+def bmp_header(path, width: int, height: int):
+    """Just the header of a 1-bit ``width x height`` BMP (no pixel data)."""
+    dib = struct.pack("<IiiHHIIiiII", 40, width, height, 1, 1, 0, 0, 2835, 2835, 2, 0)
+    path.write_bytes(b"BM" + struct.pack("<IHHI", 62, 0, 0, 62) + dib + bytes([255, 255, 255, 0, 0, 0, 0, 0]))
+    return path
+
+
+def test_an_oversized_map_is_refused_from_its_header_before_decoding(maps, tmp_path, monkeypatch):
+    limit = tracks._cfg()["map"]["max_pixels"]
+    big = png_header(tmp_path / "big.png", 12000, 12000, rows=True)  # 144 M px in a small file
+    assert big.stat().st_size < 100_000
+    with pytest.warns(Image.DecompressionBombWarning), Image.open(big) as im:  # a real image, to Pillow a bomb
+        assert im.size == (12000, 12000)
+    with monkeypatch.context() as mp:
+        mp.setattr(Image, "open", no_build)  # refused from its bytes: no image library opens it
+        t = time.perf_counter()
+        msg = one_line_error(big, "12000 x 12000 px")
+        assert time.perf_counter() - t < 2.0
+        assert f"limit of {limit} px" in msg and "map.max_pixels" in msg and "max_pixels=" in msg
+        # the cache is not read either: a cached entry of it is never loaded
+        mp.setattr(tracks, "_cache_load", no_build)
+        with pytest.raises(ValueError, match="over the limit"):
+            Track.from_png(big)
+    # past Pillow's own decompression-bomb limit our limit still speaks first, with the size
+    huge = png_header(tmp_path / "huge.png", 30000, 20000)
+    one_line_error(huge, f"30000 x 20000 px = 600.0 M px, over the limit of {limit} px")
+    # so it does for another format, which Pillow opens lazily: BMP headers of 144 M px, where Pillow would warn
+    # of a decompression bomb (our limit speaks instead), and of 600 M px, which Pillow refuses before it gives
+    # the image's size
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        one_line_error(bmp_header(tmp_path / "big.bmp", 12000, 12000), "12000 x 12000 px = 144.0 M px")
+    one_line_error(bmp_header(tmp_path / "huge.bmp", 30000, 20000), f"has 600000000 px = 600.0 M px .*, over the "
+                   f"limit of {limit} px")
+    # max_pixels= overrides the config's limit both ways; a format other than PNG is checked by Pillow's lazy
+    # open (it reads the header only), under the same limit
+    path, _, start, heading = maps["small"]
+    msg = one_line_error(path, "800 x 500 px", max_pixels=100_000, start=start, start_heading=heading)
+    assert "limit of 100000 px" in msg
+    one_line_error(maps["small_jpeg"][0], "800 x 500 px", max_pixels=100_000, start=start, start_heading=heading)
+    with pytest.raises(ValueError, match="max_pixels"):
+        Track.from_png(path, max_pixels=0)
+    monkeypatch.setitem(tracks._cfg()["map"], "max_pixels", 100_000)
+    one_line_error(path, "over the limit of 100000 px", start=start, start_heading=heading)
+    assert Track.from_png(path, start=start, start_heading=heading, max_pixels=400_000).width == 800
+    with pytest.raises(ValueError, match="800 x 500 px"):
+        tracks._border_mask(path.read_bytes(), "map", np.array([255, 255, 255]), 64)
 
 
 def one_line_error(maps_or_path, match, **kw):
