@@ -6,6 +6,8 @@ task: car                    # the task config (configs/car.yaml) this trainer r
 neat_config: neat.ini        # neat-python's config file: a name in configs/ or a path
 filter: none                 # none | pf
 pf_model: radar              # the filter's model: radar (one PF per radar, the paper's) | pose (localisation)
+                             # | learned (one PF per radar with the prediction of radar_model)
+radar_model: null            # pf_model learned: the model.pt of python -m trainers.radar_model
 track: default               # a built-in track name or a PNG map
 generations: 20
 max_generations: 40          # the paper's upper bound on --generations

@@ -1,6 +1,8 @@
 """trainers.dqn: a short run writes its files, no particle cloud reaches the replay buffer, the filtered agent
 sees the estimate, kill-and-resume equals an uninterrupted run, checkpoints are data, and every bad input
-(flag, config file, run directory) fails in one line with exit code 2 and writes nothing."""
+(flag, config file, run directory) fails in one line with exit code 2 and writes nothing: a config's values
+stay values, a run directory another process holds is refused, a run too big for the memory is refused
+before it starts, and a loadable checkpoint of the wrong structure falls back to the previous one."""
 
 from __future__ import annotations
 
@@ -18,7 +20,8 @@ from tensordict import TensorDict
 from torch.nn import functional as F
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from trainers import dqn, experiments, plots
+from tests.cli_exit import dead_pid, expect_one_line_exit, lock_held_elsewhere, snapshot
+from trainers import cli, dqn, experiments, plots
 from trainers.rundir import RunDir, RunError, load_tensors
 
 # tiny but complete runs: few envs, few particles, few gradient steps; checkpoints every 256 frames
@@ -133,10 +136,15 @@ def test_killed_run_resumes_from_its_checkpoint_and_ends_as_the_uninterrupted_on
         raise KeyboardInterrupt  # as if killed before the next checkpoint
 
     monkeypatch.setattr(RunDir, "save_checkpoint", killed_after_the_first)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(cli.Interrupted) as info:  # a KeyboardInterrupt still, carrying its one line
         dqn.main([*argv, "--out", str(tmp_path / "killed")])
     assert saves == [256] and not (tmp_path / "killed" / "metrics.json").exists()
+    message = str(info.value)
+    assert str(tmp_path / "killed" / "checkpoint.pt") in message
+    assert f"python -m trainers.dqn --resume {tmp_path / 'killed'}" in message
     monkeypatch.setattr(RunDir, "save_checkpoint", save)
+    stale = tmp_path / "killed" / f".checkpoint.pt.{dead_pid()}.tmp"  # a write the kill cut short
+    stale.write_bytes(b"half a checkpoint")
 
     collected = []
 
@@ -148,6 +156,7 @@ def test_killed_run_resumes_from_its_checkpoint_and_ends_as_the_uninterrupted_on
 
     monkeypatch.setattr(dqn, "Collector", Counting)
     resumed = dqn.main(["--resume", str(tmp_path / "killed"), "--quiet"])
+    assert not stale.exists()
     assert sum(collected) == 512 - 256  # the frames before the checkpoint are not collected again
     assert _untimed([resumed]) == _untimed([whole])
     a, b = (load_tensors(tmp_path / d / "policy.pt") for d in ("whole", "killed"))
@@ -179,7 +188,8 @@ def test_crafted_pickle_checkpoint_is_refused(run_copy, tmp_path, capsys):
     torch.save({"config": json.loads((run_copy / "config.json").read_text()), "x": Crafted()},
                run_copy / "checkpoint.pt")
     (run_copy / "checkpoint.prev.pt").unlink()
-    _fails(["--resume", str(run_copy)], capsys, "checkpoint.pt", "refused")
+    line = _fails(["--resume", str(run_copy)], capsys, "checkpoint.pt", "refused")
+    assert not any(w in line for w in ("weights_only", "can still be loaded", "trust"))  # no advice to load it
     assert not marker.exists()
 
 
@@ -215,6 +225,95 @@ def test_new_run_into_another_runs_directory_needs_overwrite(run_copy, capsys):
     assert dqn.main([*TINY, "--total-frames", "128", "--out", str(run_copy), "--overwrite"])["frames"] == 128
 
 
+def test_a_run_directory_another_process_holds_is_refused_and_nothing_is_written(run_copy, capsys):
+    before = snapshot(run_copy)
+    with lock_held_elsewhere(run_copy) as holder:  # the run is still going, in another process
+        line = _fails(["--resume", str(run_copy), "--total-frames", "768"], capsys, str(run_copy))
+        assert f"pid {holder.pid}" in line
+        assert f"pid {holder.pid}" in _fails([*TINY, "--total-frames", "128", "--out", str(run_copy), "--overwrite"],
+                                             capsys)
+        assert snapshot(run_copy) == before
+
+
+@pytest.mark.parametrize("damage", ["a list", "other keys", "another network", "history out of step"])
+def test_a_loadable_checkpoint_of_the_wrong_structure_falls_back_to_the_previous(run_copy, capsys, damage):
+    state = load_tensors(run_copy / "checkpoint.pt")
+    bad = {"a list": [1, 2], "other keys": {"config": state["config"], "frames": 512},
+           "another network": {**state, "actor": {k: torch.zeros(3) for k in state["actor"]}},
+           "history out of step": {**state, "iteration": 3}}[damage]
+    torch.save(bad, run_copy / "checkpoint.pt")  # a valid torch file, but not a checkpoint of this run
+    metrics = dqn.main(["--resume", str(run_copy), "--quiet"])  # checkpoint.prev.pt (256 frames) is intact
+    err = capsys.readouterr().err
+    assert "checkpoint.pt" in err and "previous checkpoint" in err and metrics["frames"] == 512
+    assert [r["frames"] for r in json.loads((run_copy / "history.json").read_text())] == list(range(64, 513, 64))
+
+
+def _edit(config: dict, key: str, value) -> dict:
+    group, _, name = key.rpartition(".")
+    part = config[group] if group else config
+    if value is None:
+        del part[name]
+    else:
+        part[name] = value
+    return config
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("network.hidden", [16, 16, "--seed=7"], ["'network.hidden[2]'", "--seed=7"]),  # a value, never a flag
+    ("env.track", "--seed=7", ["'env.track'", "edited"]),  # a string is a value: here, an edit of the config
+    ("collector.total_frames", None, ["'collector.total_frames'", "missing"]),
+    ("env.num_envs", "8", ["'env.num_envs'", '"8"']),
+    ("threads", 10000, ["'threads'", "10000"]),
+    ("device", "cuda:7", ["'device'", "cuda:7"]),
+    ("buffer.buffer_size", 10**12, ["buffer_size 1000000000000", "memory"]),
+    ("env", None, ["'env'", "missing"]),
+])
+def test_a_malformed_config_json_is_one_line_and_its_values_are_never_flags(run_copy, capsys, key, value, words):
+    config = _edit(json.loads((run_copy / "config.json").read_text()), key, value)
+    (run_copy / "config.json").write_text(json.dumps(config))
+    before = snapshot(run_copy)
+    if key == "env.track":  # the words in a value stay in it: the seed is the config's own
+        args = dqn.settings(config)
+        assert args.track == "--seed=7" and args.seed == config["seed"] == 0
+    assert "config.json" in _fails(["--resume", str(run_copy), "--quiet"], capsys, *words)
+    assert snapshot(run_copy) == before
+
+
+def test_another_trainers_run_directory_is_one_line(run_copy, capsys):
+    from trainers import neat as tn
+    from trainers import qtable
+
+    before = snapshot(run_copy)
+    for trainer, prog in ((qtable, "python -m trainers.qtable"), (tn, "python -m trainers.neat")):
+        line = expect_one_line_exit(capsys, trainer.main, prog, ["--resume", str(run_copy)])
+        assert f"not a config of {prog}" in line and "config.json" in line
+    assert snapshot(run_copy) == before
+
+
+def test_a_read_only_run_directory_is_refused_before_training(run_copy, capsys, monkeypatch):
+    real_access = os.access
+
+    def read_only(path, mode, **kw):  # as for a user who may not write there (root writes anywhere)
+        return False if mode & os.W_OK and Path(path) == run_copy else real_access(path, mode, **kw)
+
+    monkeypatch.setattr(os, "access", read_only)
+    before = snapshot(run_copy)
+    _fails(["--resume", str(run_copy), "--total-frames", "768"], capsys, str(run_copy), "read-only")
+    assert snapshot(run_copy) == before
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--buffer-size", str(10**12)], ["buffer_size 1000000000000", "memory"]),
+    (["--num-envs", "2147483648", "--frames-per-batch", "2147483648"], ["num_envs 2147483648", "memory"]),
+    (["--eval-episodes", "2000000000"], ["eval_episodes 2000000000", "memory"]),
+    (["--hidden", "1000000", "1000000"], ["hidden [1000000, 1000000]", "memory"]),
+    (["--threads", "10000"], ["--threads", "10000"]),
+])
+def test_a_run_that_cannot_fit_or_oversubscribes_the_machine_is_one_line(argv, words, tmp_path, capsys):
+    _fails([*TINY, *argv, "--out", str(tmp_path / "out")], capsys, *words)
+    assert not (tmp_path / "out").exists()
+
+
 def _bad_config(tmp_path, text):
     path = tmp_path / "bad.yaml"
     path.write_text(text)
@@ -237,7 +336,7 @@ def _bad_config(tmp_path, text):
     (["--resume", "/nonexistent/run"], ["/nonexistent/run"]),
     (["CONFIG", "collector: {total_frames: [1"], ["bad.yaml", "YAML"]),
     (["CONFIG", "total_frames: 100"], ["total_frames", "collector"]),
-    (["CONFIG", "env: {num_envs: 0}"], ["bad.yaml", "--num-envs", "'0'"]),
+    (["CONFIG", "env: {num_envs: 0}"], ["bad.yaml", "'env.num_envs'", "holds 0"]),
     (["CONFIG", "buffer: 5"], ["bad.yaml", "buffer"]),
 ])
 def test_bad_values_fail_in_one_line_and_write_nothing(argv, words, tmp_path, capsys):

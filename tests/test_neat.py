@@ -2,7 +2,9 @@
 guard, the population as data, short runs on the car (improvement, the run directory, exact resume that
 really starts from the checkpoint), checkpoints that are data, edited or broken run files, one-line CLI
 errors, the sweep driver, and several seeds side by side in one batched env (each seed's run equal to its
-run alone, also across kill and resume)."""
+run alone, also across kill and resume). Also: one writer per run directory, Ctrl-C's one line (a real
+SIGINT), malformed config.json files, another trainer's directory, checkpoints of the wrong structure, and
+runs too big for the memory, each refused in one line before anything is written."""
 
 from __future__ import annotations
 
@@ -11,8 +13,10 @@ import functools
 import json
 import os
 import random
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import neat
@@ -24,8 +28,8 @@ from neat.graphs import feed_forward_layers
 
 import configs
 from envs.car_arms import car_env
-from tests.cli_exit import expect_one_line_exit
-from trainers import experiments
+from tests.cli_exit import dead_pid, expect_one_line_exit, lock_held_elsewhere, snapshot
+from trainers import cli, experiments
 from trainers import feed_forward as ff
 from trainers import neat as tn
 from trainers import neat_batch as nb
@@ -412,14 +416,19 @@ def test_kill_and_resume_equals_uninterrupted_and_starts_from_the_checkpoint(tmp
         return real(self, groups, *args, **kwargs)
 
     monkeypatch.setattr(nb.Evaluator, "returns", killed_in_generation_2)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(cli.Interrupted) as info:  # a KeyboardInterrupt still, carrying its one line
         run(tmp_path, "part", "--generations", "4", "--filter", "pf")
     monkeypatch.undo()
+    assert str(tmp_path / "part" / "checkpoint.pt") in str(info.value)
+    assert f"python -m trainers.neat --resume {tmp_path / 'part'}" in str(info.value)
+    stale = tmp_path / "part" / f".checkpoint.pt.{dead_pid()}.tmp"  # a write the kill cut short
+    stale.write_bytes(b"half a checkpoint")
     random.seed(99), torch.manual_seed(99)  # as in a new process: the global RNGs are elsewhere
     part = tmp_path / "part"
     assert not (part / "metrics.json").exists()
     assert load_tensors(part / "checkpoint.pt")["population"]["generation"] == 2
     resumed = tn.main(["--resume", str(part), "--quiet", "--no-plots"])
+    assert not stale.exists()
     # the resumed run evaluated generations 2 and 3 only, and ends exactly where the uninterrupted one does
     assert (resumed["first_generation"], resumed["generations_run"]) == (2, 2)
     assert (full["first_generation"], full["generations_run"]) == (0, 4) and calls == [[8]] * 3  # --pop-size 8
@@ -488,6 +497,7 @@ def test_crafted_pickle_checkpoint_is_refused_and_runs_nothing(tmp_path, finishe
         torch.save(state, out / name)  # a full pickle, as a crafted file would be
     line = one_line_exit(capsys, ["--resume", str(out)])
     assert "refused" in line and "checkpoint" in line and not target.exists()
+    assert not any(w in line for w in ("weights_only", "can still be loaded", "trust"))  # no advice to load it
 
 
 @pytest.mark.parametrize("damage", ["empty", "truncated", "garbage"])
@@ -569,9 +579,9 @@ def test_bad_out_and_config_files_are_one_line(tmp_path, capsys):
     broken.write_text("generation: 3\n")
     assert "'generation'" in one_line_exit(capsys, ["--config", str(broken), "--out", str(tmp_path / "r")])
     broken.write_text("generations: 0\n")
-    assert "--generations" in one_line_exit(capsys, ["--config", str(broken), "--out", str(tmp_path / "r")])
+    assert "'generations' holds 0" in one_line_exit(capsys, ["--config", str(broken), "--out", str(tmp_path / "r")])
     broken.write_text("dtype: float16\n")
-    assert "--dtype" in one_line_exit(capsys, ["--config", str(broken), "--out", str(tmp_path / "r")])
+    assert "'dtype' holds \"float16\"" in one_line_exit(capsys, ["--config", str(broken), "--out", str(tmp_path / "r")])
     ini = tmp_path / "broken.ini"
     ini.write_text("[NEAT]\npop_size = thirty\n")
     assert "bad NEAT config" in one_line_exit(capsys, ["--neat-config", str(ini), "--out", str(tmp_path / "r")])
@@ -587,6 +597,130 @@ def test_new_run_into_another_runs_directory_is_refused_unless_overwrite(tmp_pat
     assert (out / "metrics.json").read_bytes() == before
     metrics = tn.main(["--out", str(out), *TINY, "--generations", "1", "--overwrite"])
     assert metrics["generations"] == 1 and read_json(out / "config.json")["generations"] == 1
+
+
+def test_a_run_directory_another_process_holds_is_refused_and_nothing_is_written(tmp_path, finished_run, capsys):
+    out = copy_run(finished_run, tmp_path)
+    before = snapshot(out)
+    with lock_held_elsewhere(out) as holder:  # the run is still going, in another process
+        assert f"pid {holder.pid}" in one_line_exit(capsys, ["--resume", str(out), "--generations", "3"])
+        assert f"pid {holder.pid}" in one_line_exit(capsys, ["--out", str(out), *TINY, "--generations", "1",
+                                                             "--overwrite"])
+        assert snapshot(out) == before
+    seeds = tmp_path / "seeds"
+    for held in (seeds, seeds / "seed-2"):  # a run of several seeds: their directory and each seed's
+        with lock_held_elsewhere(held) as holder:
+            line = one_line_exit(capsys, ["--out", str(seeds), *SMALL, "--seeds", "1", "2", "--generations", "1"])
+            assert f"pid {holder.pid}" in line and str(held) in line
+        assert snapshot(seeds) == {}
+
+
+@pytest.mark.parametrize("wrong", ["a list", "no population", "history of other rows", "rng of another run"])
+def test_a_loadable_checkpoint_of_the_wrong_structure_falls_back_to_the_previous(tmp_path, finished_run, capsys,
+                                                                                  wrong):
+    out = copy_run(finished_run, tmp_path)
+    state = load_tensors(out / "checkpoint.pt")
+    rng = {**state["rng"], "generators": {}}
+    bad = {"a list": [1, 2], "no population": {**state, "population": {"format": "something else"}},
+           "history of other rows": {**state, "history": [{"best": "high"}]},
+           "rng of another run": {**state, "rng": rng}}[wrong]
+    torch.save(bad, out / "checkpoint.pt")  # a valid torch file, but not a checkpoint of this run
+    (out / "metrics.json").unlink()
+    metrics = tn.main(["--resume", str(out), "--quiet", "--no-plots"])
+    err = capsys.readouterr().err
+    assert "checkpoint.pt" in err and "previous checkpoint" in err and len(err.strip().splitlines()) == 1
+    assert (metrics["first_generation"], metrics["generations_run"]) == (1, 1)
+    assert strip(metrics) == strip(finished_run[1])
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("dtype", "float16", ["'dtype'", "float16"]),
+    ("generations", None, ["'generations'", "missing"]),  # None: the key deleted
+    ("pop_size", "8", ["'pop_size'", '"8"']),
+    ("filter_map_shift", [0, "--seed=7"], ["'filter_map_shift[1]'", "--seed=7"]),
+    ("neat", {"NEAT": {"pop_size": "8\n[DefaultGenome]\nnum_inputs = 6"}}, ["'neat.NEAT.pop_size'", "one-line"]),
+    ("input_scale", 0, ["'input_scale'"]),
+    ("pop_size", 2000000000, ["pop_size 2000000000", "memory"]),
+])
+def test_a_malformed_config_json_is_one_line_before_anything_runs(tmp_path, finished_run, capsys, key, value, match):
+    out = copy_run(finished_run, tmp_path)
+    cfg = read_json(out / "config.json")
+    if value is None:
+        del cfg[key]
+    else:
+        cfg[key] = value
+    (out / "config.json").write_text(json.dumps(cfg))
+    before = snapshot(out)
+    line = one_line_exit(capsys, ["--resume", str(out)])
+    assert "config.json" in line and all(w in line for w in match), line
+    assert snapshot(out) == before
+
+
+def test_another_trainers_run_directory_is_one_line(tmp_path, finished_run, capsys):
+    from trainers import dqn, qtable
+
+    out = copy_run(finished_run, tmp_path)
+    before = snapshot(out)
+    for trainer, prog in ((qtable, "python -m trainers.qtable"), (dqn, "python -m trainers.dqn")):
+        line = expect_one_line_exit(capsys, trainer.main, prog, ["--resume", str(out)])
+        assert f"not a config of {prog}" in line and "config.json" in line
+    assert snapshot(out) == before
+
+
+def test_a_read_only_run_directory_is_refused_before_evolving(tmp_path, finished_run, capsys, monkeypatch):
+    out = copy_run(finished_run, tmp_path)
+    real_access = os.access
+
+    def read_only(path, mode, **kw):  # as for a user who may not write there (root writes anywhere)
+        return False if mode & os.W_OK and Path(path) == out else real_access(path, mode, **kw)
+
+    monkeypatch.setattr(os, "access", read_only)
+    before = snapshot(out)
+    line = one_line_exit(capsys, ["--resume", str(out), "--generations", "3"])
+    assert str(out) in line and "read-only" in line and snapshot(out) == before
+
+
+@pytest.mark.parametrize("flags, match", [
+    (["--pop-size", "2000000000"], ["pop_size 2000000000", "memory"]),
+    (["--episodes-per-genome", "2000000000"], ["episodes_per_genome 2000000000", "memory"]),
+    (["--retest-episodes", "2000000000"], ["retest_episodes 2000000000", "memory"]),
+    (["--threads", "10000"], ["--threads", "10000"]),
+])
+def test_a_run_that_cannot_fit_or_oversubscribes_the_machine_is_one_line(tmp_path, capsys, flags, match):
+    line = one_line_exit(capsys, ["--out", str(tmp_path / "run"), *TINY, *flags])
+    assert all(w in line for w in match), line
+    assert not (tmp_path / "run").exists()
+
+
+def test_config_file_values_are_values_not_command_line_words(tmp_path, capsys):
+    (tmp_path / "c.yaml").write_text("filter_map_shift: [2, -3]\ngenerations: 1\ntrack: --seed=7\n")
+    line = one_line_exit(capsys, ["--config", str(tmp_path / "c.yaml"), "--out", str(tmp_path / "run"), *TINY])
+    assert "--seed=7" in line and "track" in line  # the track's name, refused by the env, not a flag
+    (tmp_path / "c.yaml").write_text("filter_map_shift: [2, -3]\ngenerations: 1\n")
+    tn.main(["--config", str(tmp_path / "c.yaml"), "--out", str(tmp_path / "run"), *TINY])
+    assert read_json(tmp_path / "run" / "config.json")["filter_map_shift"] == [2, -3]
+
+
+def test_ctrl_c_ends_a_run_with_one_line_naming_the_resume_command_exit_130(tmp_path):
+    out = tmp_path / "run"
+    argv = ["--out", str(out), "--max-steps", "300", "--pop-size", "30", "--episodes-per-genome", "3",
+            "--generations", "40", "--quiet", "--no-plots"]
+    proc = subprocess.Popen([sys.executable, "-m", "trainers.neat", *argv], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, env=os.environ | {"OMP_NUM_THREADS": "1"})
+    try:
+        deadline = time.monotonic() + 180
+        while not (out / "checkpoint.pt").is_file():
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=180)
+    finally:
+        proc.kill()
+        proc.wait()
+    lines = err.strip().splitlines()
+    assert proc.returncode == 130 and len(lines) == 1 and "Traceback" not in err, err
+    assert str(out / "checkpoint.pt") in lines[0] and f"python -m trainers.neat --resume {out}" in lines[0]
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no lock or temporary file left behind
 
 
 @pytest.mark.parametrize("flags", [["--threads", "-1"], ["--resume", "no/such/run"]])
@@ -629,7 +763,7 @@ def test_sweep_runs_every_arm_and_level_with_the_seeds_side_by_side_and_reuses_f
 
     def sweep():
         return experiments.neat_sweep(out, seeds=[0, 1], levels=[[5, 10]], filters=arms, flags=flags, progress=False,
-                                      cars={"deterministic": {}})
+                                      cars={"deterministic": {}}, tracks=["default"])
 
     summary = sweep()
     assert {u["status"] for u in summary["units"].values()} == {"done"} and len(summary["units"]) == 3
@@ -784,3 +918,13 @@ def test_side_by_side_returns_and_poses_per_seed_equal_those_alone(arm, pop):
     finally:
         nb.seed_blocks = blocks
     assert not any(torch.equal(mixed[1], own[1]) for mixed, own in zip(one_stream[1:], side[1:]))
+
+
+def test_the_learned_filter_needs_its_model_file_and_refuses_a_bad_one(tmp_path, capsys):
+    out = tmp_path / "run"
+    line = one_line_exit(capsys, ["--filter", "pf", "--pf-model", "learned", "--out", str(out), *TINY])
+    assert "radar_model" in line and not out.exists()
+    (tmp_path / "model.pt").write_bytes(b"not a model")
+    line = one_line_exit(capsys, ["--filter", "pf", "--pf-model", "learned", "--radar-model",
+                                  str(tmp_path / "model.pt"), "--out", str(out), *TINY])
+    assert "model.pt" in line and not out.exists()

@@ -1,24 +1,30 @@
 """Tests of trainers.qtable: the batched update rule and that the flags reach it, a small run that learns, the
 run directory, exact resume (and that a resume really starts from the checkpoint), checkpoints that are data,
-edited or broken run files, and one-line CLI errors with exit code 2."""
+edited or broken run files (a malformed config.json, a loadable checkpoint of the wrong structure, another
+trainer's directory, a read-only one), one writer per run directory (real processes), Ctrl-C, runs too big
+for the memory, and one-line CLI errors with exit code 2."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pickle
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import torch
 
+import configs
 from envs.grid import GridNavEnv
-from tests.cli_exit import expect_one_line_exit
-from trainers import qtable, rundir
-from trainers.rundir import load_tensors
+from tests.cli_exit import dead_pid, expect_one_line_exit, lock_held_elsewhere, snapshot
+from trainers import cli, qtable, rundir
+from trainers.rundir import RunDir, load_tensors
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--episodes", "800", "--num-envs", "64", "--num-particles", "20", "--eval-episodes", "1000",
@@ -243,6 +249,7 @@ def test_crafted_pickle_checkpoint_is_refused(runs, tmp_path, capsys, how):
             pickle.dump({"q": WritesAFile(marker)}, f, protocol=2)
     line = one_line_exit(capsys, ["--resume", str(cut), "--quiet"])
     assert "checkpoint.pt" in line and "refused" in line
+    assert not any(w in line for w in ("weights_only", "can still be loaded", "trust"))  # no advice to load it
     assert not marker.exists()
 
 
@@ -277,6 +284,182 @@ def test_new_run_into_another_run_is_refused_unless_overwrite(runs, tmp_path, ca
     assert (cut / "config.json").read_text() == before
     argv = [*TINY, "--episodes", "40", "--checkpoint-every", "20", "--out", str(cut), "--overwrite"]
     assert qtable.main(argv)["episodes"] == 40
+
+
+# ---- one writer per run directory, and Ctrl-C ----------------------------------------------------------
+LONG = ["--filter", "none", "--episodes", "1000000", "--num-envs", "8", "--eval-episodes", "10",
+        "--checkpoint-every", "200", "--quiet", "--no-figures"]
+SHORT = ["--filter", "none", "--episodes", "20", "--num-envs", "8", "--eval-episodes", "10", "--quiet", "--no-figures"]
+CHILD_ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def test_a_second_writer_and_a_resume_of_a_live_run_are_refused_and_ctrl_c_names_the_resume_command(tmp_path,
+                                                                                                        capsys):
+    out = tmp_path / "run"
+    first = subprocess.Popen([sys.executable, "-m", "trainers.qtable", *LONG, "--seed", "1", "--out", str(out)],
+                             cwd=ROOT, env=CHILD_ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 180
+        while not (out / "checkpoint.pt").is_file():  # it trains
+            assert first.poll() is None and time.monotonic() < deadline, first.stderr.read() if first.poll() else ""
+            time.sleep(0.1)
+        # another writer into the same directory (two runs started with --overwrite), a real process: refused
+        second = subprocess.run([sys.executable, "-m", "trainers.qtable", *SHORT, "--seed", "2", "--out", str(out),
+                                 "--overwrite"], cwd=ROOT, env=CHILD_ENV, capture_output=True, text=True, timeout=180)
+        lines = second.stderr.strip().splitlines()
+        assert second.returncode == 2 and len(lines) == 1 and f"pid {first.pid}" in lines[0], second.stderr
+        assert f"pid {first.pid}" in one_line_exit(capsys, ["--resume", str(out), "--quiet"])  # a resume of it too
+        assert json.loads((out / "config.json").read_text())["seed"] == 1  # the first run's files only
+        first.send_signal(signal.SIGINT)
+        _, err = first.communicate(timeout=180)
+    finally:
+        first.kill()
+        first.wait()
+    lines = err.strip().splitlines()
+    assert first.returncode == 130 and len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith("python -m trainers.qtable: interrupted: ") and str(out / "checkpoint.pt") in lines[0]
+    assert f"python -m trainers.qtable --resume {out}" in lines[0]
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no lock or temporary file left behind
+    assert qtable.main(["--resume", str(out), "--quiet", "--stop-after", "1"]) is None  # the command it names
+
+
+def test_a_run_directory_another_process_holds_is_refused_and_nothing_is_written(runs, tmp_path, capsys):
+    cut = cut_copy(runs, tmp_path)
+    before = snapshot(cut)
+    with lock_held_elsewhere(cut) as holder, count_steps() as calls:
+        line = one_line_exit(capsys, ["--resume", str(cut), "--quiet"])
+        assert f"pid {holder.pid}" in line and str(cut) in line
+        assert f"pid {holder.pid}" in one_line_exit(capsys, [*TINY, "--out", str(cut), "--overwrite"])
+        assert snapshot(cut) == before and calls.n == 0
+    with lock_held_elsewhere(tmp_path / "seeds") as holder:  # a run of several seeds: its directory is locked
+        assert f"pid {holder.pid}" in one_line_exit(capsys, [*ONE_SEED, "--seeds", "1", "2", "--out",
+                                                             str(tmp_path / "seeds")])
+        assert snapshot(tmp_path / "seeds") == {}
+
+
+def test_ctrl_c_in_a_run_names_its_last_checkpoint_and_releases_the_directory(tmp_path, monkeypatch):
+    real, saves = qtable.q_update, []
+    monkeypatch.setattr(RunDir, "save_checkpoint", lambda self, state, real_save=RunDir.save_checkpoint: (
+        saves.append(1), real_save(self, state)))
+
+    def interrupted_after_a_checkpoint(*args):
+        if saves:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(qtable, "q_update", interrupted_after_a_checkpoint)
+    out = tmp_path / "run"
+    with pytest.raises(cli.Interrupted) as info:  # still a KeyboardInterrupt for in-process callers
+        qtable.main([*TINY, "--out", str(out)])
+    message = str(info.value)
+    assert str(out / "checkpoint.pt") in message and f"python -m trainers.qtable --resume {out}" in message
+    assert not (out / rundir.LOCK).exists()
+    monkeypatch.undo()
+    assert qtable.main(["--resume", str(out), "--quiet"])["episodes"] == 300
+
+
+def test_stale_temp_files_of_a_killed_writer_are_removed_on_resume(runs, tmp_path):
+    cut = cut_copy(runs, tmp_path)
+    stale = [cut / f".checkpoint.pt.{dead_pid()}.tmp", cut / f".config.json.{dead_pid()}.tmp"]
+    for path in stale:
+        path.write_bytes(b"half a checkpoint")
+    same_result(runs["full"], qtable.main(["--resume", str(cut), "--quiet"]), runs["root"] / "full", cut)
+    assert not any(p.exists() for p in stale)
+
+
+@pytest.mark.parametrize("wrong", ["a list", "other keys", "a tensor of another shape", "logs out of step"])
+def test_a_loadable_checkpoint_of_the_wrong_structure_falls_back_to_the_previous(runs, tmp_path, capsys, wrong):
+    cut = cut_copy(runs, tmp_path)
+    state = load_tensors(cut / "checkpoint.pt")
+    bad = {"a list": [1, 2, 3], "other keys": {"config": state["config"], "q": torch.zeros(3)},
+           "a tensor of another shape": {**state, "ret": torch.zeros(5, dtype=torch.float64)},
+           "logs out of step": {**state, "counters": {**state["counters"], "finished": 150}}}[wrong]
+    torch.save(bad, cut / "checkpoint.pt")  # a valid torch file, but not a checkpoint of this run
+    resumed = qtable.main(["--resume", str(cut), "--quiet"])
+    err = capsys.readouterr().err
+    assert "checkpoint.pt" in err and "previous checkpoint" in err and len(err.strip().splitlines()) == 1
+    same_result(runs["full"], resumed, runs["root"] / "full", cut)
+
+
+# ---- every saved file checked before anything runs ------------------------------------------------------
+@pytest.mark.parametrize("edit, words", [
+    ({"episodes": None}, ["'episodes'", "missing"]),  # None: the key deleted
+    ({"num_envs": "32"}, ["'num_envs'", '"32"']),
+    ({"filter": 3}, ["'filter'", "3"]),
+    ({"episodes": [300]}, ["'episodes'", "[300]"]),
+    ({"device": "cuda:7"}, ["'device'", "cuda:7"]),
+    ({"threads": 10000}, ["'threads'", "10000"]),
+    ({"num_envs": 2147483647}, ["num_envs 2147483647", "memory"]),
+    ({"num_particles": 2000000000}, ["num_particles 2000000000", "memory"]),
+    ({"eval_episodes": 2000000000}, ["eval_episodes 2000000000", "memory"]),
+    ({"env": {"obs_model": "sonar"}}, ["'env.obs_model'", "sonar"]),
+    ({"env": None}, ["'env'", "missing"]),
+])
+def test_a_malformed_config_json_is_one_line_before_anything_runs(runs, tmp_path, capsys, edit, words):
+    cut = cut_copy(runs, tmp_path)
+    cfg = json.loads((cut / "config.json").read_text())
+    for key, value in edit.items():
+        if value is None:
+            del cfg[key]
+        else:
+            cfg[key] = {**cfg[key], **value} if isinstance(value, dict) else value
+    (cut / "config.json").write_text(json.dumps(cfg))
+    before = snapshot(cut)
+    with count_steps() as calls:
+        line = one_line_exit(capsys, ["--resume", str(cut), "--quiet"])
+    assert "config.json" in line and all(w in line for w in words), line
+    assert snapshot(cut) == before and calls.n == 0
+
+
+def test_another_trainers_run_directory_is_one_line(runs, tmp_path, capsys):
+    from trainers import dqn
+    from trainers import neat as tn
+
+    cut = cut_copy(runs, tmp_path)
+    (cut / "config.json").write_text(json.dumps(configs.load("dqn")))  # a dqn run's keys
+    before = snapshot(cut)
+    assert "not a config of python -m trainers.qtable" in one_line_exit(capsys, ["--resume", str(cut)])
+    shutil.copy(runs["root"] / "cut" / "config.json", cut / "config.json")
+    for trainer, prog in ((dqn, "python -m trainers.dqn"), (tn, "python -m trainers.neat")):
+        line = expect_one_line_exit(capsys, trainer.main, prog, ["--resume", str(cut)])
+        assert f"not a config of {prog}" in line and "config.json" in line
+    assert snapshot(cut) == {**before, "config.json": (runs["root"] / "cut" / "config.json").read_bytes()}
+
+
+def test_a_read_only_run_directory_is_refused_before_training(runs, tmp_path, capsys, monkeypatch):
+    cut = cut_copy(runs, tmp_path)
+    real_access = os.access
+
+    def read_only(path, mode, **kw):  # as for a user who may not write there (root writes anywhere)
+        return False if mode & os.W_OK and Path(path) == cut else real_access(path, mode, **kw)
+
+    monkeypatch.setattr(os, "access", read_only)
+    before = snapshot(cut)
+    with count_steps() as calls:
+        line = one_line_exit(capsys, ["--resume", str(cut), "--quiet"])
+    assert str(cut) in line and "read-only" in line and calls.n == 0 and snapshot(cut) == before
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--num-envs", "2147483647"], ["num_envs 2147483647"]),
+    (["--num-particles", "2000000000"], ["num_particles 2000000000"]),
+    (["--eval-episodes", "2000000000"], ["eval_episodes 2000000000"]),
+    (["--config", "CONFIG"], ["grid_points 100000"]),
+])
+def test_a_run_that_cannot_fit_in_memory_is_one_line_before_anything_is_written(tmp_path, capsys, argv, words):
+    (tmp_path / "c.yaml").write_text("grid_points: 100000\n")  # a Q-table of 100000^2 x 24 entries
+    argv = [str(tmp_path / "c.yaml") if w == "CONFIG" else w for w in argv]
+    line = one_line_exit(capsys, [*TINY, *argv, "--out", str(tmp_path / "run")])
+    assert "memory" in line and all(w in line for w in words), line
+    assert not (tmp_path / "run").exists()
+
+
+def test_threads_beyond_the_machines_cores_are_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "trainers.qtable", *SHORT, "--threads", "10000", "--out",
+                           str(tmp_path / "run")], capture_output=True, text=True, cwd=ROOT, env=CHILD_ENV, timeout=300)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "--threads" in lines[0] and "10000" in lines[0], proc.stderr
+    assert not (tmp_path / "run").exists()
 
 
 # ---- bad command lines -----------------------------------------------------------------------
@@ -371,6 +554,23 @@ def test_seeds_keep_finished_runs_and_refuse_another_config_unless_overwrite(tmp
     assert all(json.loads((tmp_path / f"seed-{k}" / "config.json").read_text())["alpha"] == 0.5 for k in (1, 2))
 
 
+def test_seeds_finish_again_a_run_whose_metrics_json_is_no_metrics(tmp_path, capsys):
+    argv = [*ONE_SEED, "--episodes", "60", "--checkpoint-every", "30", "--seeds", "1", "--out", str(tmp_path)]
+    first = qtable.main(argv)
+    (tmp_path / "seed-1" / "metrics.json").write_text('{"eval": "high"}')  # JSON, but no run's metrics
+    again = qtable.main(argv)
+    assert "metrics.json" in capsys.readouterr().err
+    assert {k: v for k, v in again[1].items() if k not in TIMING} == {k: v for k, v in first[1].items()
+                                                                     if k not in TIMING}
+
+
+def test_a_resume_may_change_the_thread_count_alone(runs, tmp_path):
+    cut = cut_copy(runs, tmp_path)
+    cfg = json.loads((cut / "config.json").read_text())
+    (cut / "config.json").write_text(json.dumps({**cfg, "threads": 1}))  # another machine: it does not change results
+    same_result(runs["full"], qtable.main(["--resume", str(cut), "--quiet"]), runs["root"] / "full", cut)
+
+
 @pytest.mark.parametrize("argv, words", [
     (["--seeds", "3", "3"], "appears twice"),
     (["--seeds", "3", "--seed", "4"], "not allowed with"),
@@ -384,18 +584,21 @@ def test_bad_seeds_exit_2_with_one_line(capsys, tmp_path, argv, words):
 
 # ---- the default thread rule -----------------------------------------------------------------------
 def test_default_threads_split_the_cores_among_runs_and_return_when_they_end(tmp_path):
+    # the runs are the processes holding a run directory's lock, counted from the system's lock table
     before = torch.get_num_threads()
-    a = rundir.CoreShare(directory=tmp_path, cores=4, recheck_s=3600.0)
+    a = rundir.CoreShare(scope=tmp_path, cores=4, recheck_s=3600.0)
     try:
         assert a.threads == 4 and torch.get_num_threads() == 4  # alone: all of torch's default
-        b = rundir.CoreShare(directory=tmp_path, cores=4)
-        assert b.threads == 2 and a.poll() == 4  # a re-counts only every recheck_s ...
-        assert a.poll(force=True) == 2  # ... and then takes its half
-        c = rundir.CoreShare(threads=3, directory=tmp_path, cores=4)  # an explicit count is kept, and counts
-        assert c.threads == 3 and a.poll(force=True) == 1 and c.poll(force=True) == 3
-        c.close()
-        b.close()
+        with lock_held_elsewhere(tmp_path / "b", real=False):
+            assert a.poll() == 4  # a re-counts only every recheck_s ...
+            assert a.poll(force=True) == 2  # ... and then takes its half
+            c = rundir.CoreShare(threads=3, scope=tmp_path, cores=4)  # an explicit count is kept
+            with lock_held_elsewhere(tmp_path / "c", real=False):
+                assert c.threads == 3 and a.poll(force=True) == 1 and c.poll(force=True) == 3
+            c.close()
         assert a.poll(force=True) == 4
+        with rundir.RunLock(tmp_path / "mine"):  # this process's own runs count once: it is one run
+            assert a.poll(force=True) == 4
     finally:
         a.close()
     assert torch.get_num_threads() == before
@@ -403,36 +606,40 @@ def test_default_threads_split_the_cores_among_runs_and_return_when_they_end(tmp
 
 def test_a_run_that_dies_gives_its_cores_back(tmp_path):
     # another run's lock, held by a process that is then killed: the system drops it, the share comes back
-    code = (f"import fcntl, time; f = open({str(tmp_path / 'run-0.lock')!r}, 'a'); fcntl.flock(f, fcntl.LOCK_EX); "
-            "print('held', flush=True); time.sleep(120)")
-    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
-    share = None
-    try:
-        assert child.stdout.readline().strip() == "held"
-        share = rundir.CoreShare(directory=tmp_path, cores=2)
-        assert share.threads == 1
-        child.kill()
-        child.wait()
-        assert share.poll(force=True) == 2
-    finally:
-        child.kill()
-        child.wait()
-        if share is not None:
+    with lock_held_elsewhere(tmp_path / "other", real=False) as child:
+        share = rundir.CoreShare(scope=tmp_path, cores=2)
+        try:
+            assert share.threads == 1
+            child.kill()
+            child.wait()
+            assert share.poll(force=True) == 2
+        finally:
             share.close()
 
 
-def test_a_training_run_re_counts_the_runs_as_it_goes(tmp_path, monkeypatch):
-    import fcntl
+def test_the_thread_rule_keeps_no_file_outside_the_run_directory(tmp_path, monkeypatch):
+    # no lock directory in the shared temp dir any more: a run's only lock is the one in its own directory
+    monkeypatch.setenv("TMPDIR", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    import tempfile
 
+    monkeypatch.setattr(tempfile, "tempdir", None)
+    qtable.main(["--filter", "none", "--episodes", "20", "--num-envs", "8", "--eval-episodes", "10", "--quiet",
+                 "--no-figures", "--out", str(tmp_path / "run")])
+    assert list((tmp_path / "tmp").iterdir()) == []
+    assert not (tmp_path / "run" / rundir.LOCK).exists()  # released and removed at the end
+
+
+def test_a_training_run_re_counts_the_runs_as_it_goes(tmp_path, monkeypatch):
     real_share, real_update, seen = rundir.CoreShare, qtable.q_update, []
-    monkeypatch.setattr(qtable, "CoreShare", lambda threads: real_share(threads, directory=tmp_path, recheck_s=0.0,
+    monkeypatch.setattr(qtable, "CoreShare", lambda threads: real_share(threads, scope=tmp_path, recheck_s=0.0,
                                                                          cores=4))
-    with open(tmp_path / "run-99.lock", "a") as other:  # another run, started while this one trains
+    with contextlib.ExitStack() as others:  # another run, started while this one trains
 
         def spy(*args):
             seen.append(torch.get_num_threads())
             if len(seen) == 3:
-                fcntl.flock(other, fcntl.LOCK_EX)
+                others.enter_context(lock_held_elsewhere(tmp_path / "other", real=False))
             return real_update(*args)
 
         monkeypatch.setattr(qtable, "q_update", spy)

@@ -1,4 +1,6 @@
-"""Run directories: atomic data-only files, checkpoint fallback, refused pickles and edited configs."""
+"""Run directories: atomic data-only files, checkpoint fallback (for a damaged file and for one of the wrong
+structure), refused pickles in our own words, edited configs, the one-writer lock (real processes racing),
+stale temporary files, schemas, the memory check, the thread bound and Ctrl-C's one line."""
 
 import json
 import os
@@ -206,3 +208,220 @@ def test_random_bytes_of_every_kind_give_one_line_naming_the_file(tmp_path):
         assert message.startswith(f"{path}: ") and "\n" not in message
         kinds.add(message.split("corrupt: ", 1)[-1][:20] if "corrupt: " in message else "refused")
     assert len(kinds) >= 4
+
+
+# ---- one writer per run directory ------------------------------------------------------------------
+def _race(directory, who, ready, done, results):
+    """One of two writers started together on ``directory``: lock, write the run's first and last files."""
+    from trainers import rundir
+
+    ready.wait()
+    try:
+        with rundir.RunLock(directory):
+            RunDir.start(directory, {"who": who}, overwrite=True)
+            done.wait()  # the other writer tries while this one holds the directory
+            RunDir(directory).write_json("metrics.json", {"who": who})
+        results.put((who, os.getpid(), "wrote"))
+    except RunError as exc:
+        done.wait()
+        results.put((who, os.getpid(), str(exc)))
+
+
+def test_two_writers_started_together_one_is_refused_naming_the_other(tmp_path):
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    ready, done, results = ctx.Barrier(2), ctx.Barrier(2), ctx.Queue()
+    procs = [ctx.Process(target=_race, args=(tmp_path / "run", who, ready, done, results)) for who in (1, 2)]
+    for p in procs:
+        p.start()
+    got = sorted(results.get(timeout=60) for _ in procs)
+    for p in procs:
+        p.join(timeout=60)
+    wrote = [g for g in got if g[2] == "wrote"]
+    refused = [g for g in got if g[2] != "wrote"]
+    assert len(wrote) == 1 and len(refused) == 1, got
+    assert f"pid {wrote[0][1]}" in refused[0][2] and "\n" not in refused[0][2]
+    # the directory holds one run's files, both from the writer that held it
+    assert read_json(tmp_path / "run" / "config.json") == read_json(tmp_path / "run" / "metrics.json") == {
+        "who": wrote[0][0]}
+
+
+def test_the_lock_is_released_on_any_exit_and_a_killed_holders_lock_is_taken_over(tmp_path):
+    from tests.cli_exit import lock_held_elsewhere
+    from trainers import rundir
+
+    with pytest.raises(RuntimeError), rundir.RunLock(tmp_path):
+        raise RuntimeError("the run failed")
+    assert not (tmp_path / rundir.LOCK).exists()  # released and removed
+    with lock_held_elsewhere(tmp_path) as child:
+        with pytest.raises(rundir.RunBusy, match=f"pid {child.pid}"):
+            rundir.RunLock(tmp_path).acquire()
+        assert (tmp_path / rundir.LOCK).read_text().strip() == str(child.pid)
+        child.kill()
+        child.wait()
+        assert (tmp_path / rundir.LOCK).exists()  # a killed holder leaves its file, unlocked
+        with rundir.RunLock(tmp_path) as lock:
+            assert lock.held and (tmp_path / rundir.LOCK).read_text().strip() == str(os.getpid())
+
+
+def test_stale_temp_files_of_dead_writers_are_removed_when_the_lock_is_taken(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    from trainers import rundir
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(dead.stdout)
+    stale = tmp_path / f".checkpoint.pt.{dead_pid}.tmp"  # its writer is gone
+    reused = tmp_path / f".config.json.{os.getpid()}.tmp"  # a live pid, but older than this process: pid reused
+    live = tmp_path / f".metrics.json.{os.getpid()}.tmp"  # a write of this live process, now
+    for path in (stale, reused, live):
+        path.write_bytes(b"half a file")
+    os.utime(reused, (time.time() - 3600, rundir.PROCESS_START - 60))
+    (tmp_path / "checkpoint.pt").write_bytes(b"kept")
+    with rundir.RunLock(tmp_path):
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+            [live.name, "checkpoint.pt", rundir.LOCK])
+
+
+def test_a_read_only_directory_is_refused_before_anything_runs(tmp_path, monkeypatch):
+    from trainers import rundir
+
+    run = RunDir.start(tmp_path / "r", {"a": 1})
+    run.save_checkpoint({"step": torch.tensor(1)})
+    if os.geteuid() != 0:  # root writes anywhere: then only the permission check can be seen failing
+        os.chmod(run.path, 0o500)
+        try:
+            with pytest.raises(RunError, match="read-only"):
+                RunDir.resume(run.path)
+        finally:
+            os.chmod(run.path, 0o700)
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **kw: False if mode & os.W_OK else real_access(p, mode, **kw))
+    with pytest.raises(RunError, match=f"{run.path}: read-only"):
+        RunDir.resume(run.path)
+    monkeypatch.undo()
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("builtins.open", full_disk)  # the real test write fails
+    with pytest.raises(RunError, match="No space left"):
+        rundir.check_writable(run.path)
+
+
+# ---- checkpoints that load but are not checkpoints, and what the refusal says ---------------------------
+def test_a_loadable_file_that_is_not_a_checkpoint_falls_back_to_the_previous(tmp_path, capsys):
+    from trainers import rundir
+
+    schema = rundir.Record({"step": rundir.Tensor(torch.long, ())})
+    run = RunDir.start(tmp_path / "r", {"a": 1})
+    run.save_checkpoint({"step": torch.tensor(1)})
+    run.save_checkpoint({"step": torch.tensor(2)})
+    config = read_json(run.file("config.json"))
+    for wrong in ([1, 2, 3], {"x": 1}, {"config": config, "step": "two"}, {"config": config, "step": torch.zeros(3)},
+                  {"config": config, "step": torch.tensor(2), "extra": 1}):
+        torch.save(wrong, run.file("checkpoint.pt"))  # a valid torch file of the wrong structure
+        assert int(run.load_checkpoint(schema=schema)["step"]) == 1
+        err = capsys.readouterr().err
+        assert "checkpoint.pt" in err and "previous checkpoint" in err and len(err.strip().splitlines()) == 1
+
+    def only_step_1(state):  # what a trainer's check does: raise for a state the run cannot use
+        if int(state["step"]) != 1:
+            raise ValueError(f"step {int(state['step'])} is not one of this run")
+
+    save_tensors(run.file("checkpoint.pt"), {"config": config, "step": torch.tensor(2)})
+    assert int(run.load_checkpoint(schema=schema, check=only_step_1)["step"]) == 1
+    assert "step 2 is not one of this run" in capsys.readouterr().err
+    torch.save({"config": config, "step": "x"}, run.file("checkpoint.prev.pt"))  # neither is usable: one line
+    with pytest.raises(RunError, match="checkpoint.prev.pt") as err:
+        run.load_checkpoint(schema=schema, check=only_step_1)
+    assert "\n" not in str(err.value)
+
+
+def test_the_refusal_of_an_unsafe_checkpoint_gives_no_advice_to_load_it_unsafely(tmp_path):
+    target = tmp_path / "pwned"
+    bad = tmp_path / "checkpoint.pt"
+    torch.save({"x": _Payload(str(target))}, bad)
+    with pytest.raises(RunError) as err:
+        load_tensors(bad)
+    message = str(err.value)
+    assert "refused" in message and "no checkpoint of this project holds one" in message
+    for advice in ("weights_only", "can still be loaded", "trust"):  # torch's way round the refusal: never ours
+        assert advice not in message
+    assert not target.exists()
+
+
+# ---- schemas ----------------------------------------------------------------------------------------
+def test_a_schema_names_the_file_the_key_and_what_was_expected():
+    from trainers import rundir
+
+    schema = rundir.Record({"episodes": rundir.Int(1, 10), "alpha": rundir.Float(0, 1, lo_open=True),
+                            "env": rundir.Record({"model": rundir.OneOf("radar", "cartesian")}),
+                            "hidden": rundir.ListOf(rundir.Int(1), min_len=1), "q": rundir.Tensor(torch.float64, (2,)),
+                            "track": rundir.Nullable(rundir.Str())}, name="a run of X")
+    good = {"episodes": 3, "alpha": 1, "env": {"model": "radar"}, "hidden": [4],
+            "q": torch.zeros(2, dtype=torch.float64), "track": None}
+    assert rundir.validate(good, schema, "f.json") is good
+    for bad, words in (({**good, "episodes": 11}, ["'episodes'", "11", "[1, 10]"]),
+                       ({**good, "episodes": True}, ["'episodes'", "true"]),
+                       ({**good, "episodes": 2.0}, ["'episodes'"]),
+                       ({**good, "alpha": 0}, ["'alpha'", "(0, 1]"]), ({**good, "alpha": float("nan")}, ["'alpha'"]),
+                       ({**good, "env": {"model": "sonar"}}, ["'env.model'", '"sonar"']),
+                       ({**good, "hidden": [4, "--seed=7"]}, ["'hidden[1]'", "--seed=7"]),
+                       ({**good, "q": torch.zeros(3)}, ["'q'", "float32", "[3]"]),
+                       ({k: v for k, v in good.items() if k != "episodes"}, ["'episodes'", "missing"]),
+                       ({**good, "extra": 1}, ["unknown key 'extra'"]),
+                       ({"neat": {}, "seed": 1}, ["not a run of X", "'episodes'", "'neat'"]),
+                       ([1], ["f.json", "a run of X"])):
+        with pytest.raises(RunError) as err:
+            rundir.validate(bad, schema, "f.json")
+        message = str(err.value)
+        assert message.startswith("f.json") and "\n" not in message and all(w in message for w in words), message
+    rundir.validate({"env": {}}, schema, "--config", partial=True)  # a --config file sets some keys
+
+
+# ---- the memory a run needs, threads, Ctrl-C ---------------------------------------------------------------
+def test_memory_check_names_the_biggest_part_with_its_counts():
+    cli.check_memory({"small": 10, "big: num_envs 4 x 100": 400}, available=1000)
+    with pytest.raises(ValueError) as err:
+        cli.check_memory({"small": 10, "big: num_envs 2147483647 x 256 bytes": 2147483647 * 256}, available=10**9)
+    message = str(err.value)
+    assert "num_envs 2147483647" in message and "550 GB" in message and "1 GB" in message
+    assert cli.available_memory() is None or cli.available_memory() > 0
+
+
+def test_threads_are_at_most_the_machines_cores():
+    import argparse
+
+    assert cli.thread_count("0") == 0 and cli.thread_count(str(os.cpu_count())) == os.cpu_count()
+    with pytest.raises(argparse.ArgumentTypeError, match="10000"):
+        cli.thread_count("10000")
+
+
+def test_ctrl_c_is_one_line_naming_the_checkpoint_and_the_resume_command_exit_130(tmp_path, capsys):
+    run = RunDir.start(tmp_path / "my run", {"a": 1})
+
+    def interrupted_before_a_checkpoint():
+        raise cli.interrupted("python -m trainers.x", run.path)
+
+    with pytest.raises(SystemExit) as info:
+        cli.entry(interrupted_before_a_checkpoint, "python -m trainers.x")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert info.value.code == 130 and len(err) == 1 and "--overwrite" in err[0] and "nothing to resume" in err[0]
+    run.save_checkpoint({"step": torch.tensor(1)})
+    with pytest.raises(SystemExit) as info:
+        cli.entry(interrupted_before_a_checkpoint, "python -m trainers.x")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert info.value.code == 130 and len(err) == 1
+    assert err[0].startswith("python -m trainers.x: interrupted: ")
+    assert str(run.file("checkpoint.pt")) in err[0] and f"python -m trainers.x --resume '{run.path}'" in err[0]
+
+    def plain_ctrl_c():
+        raise KeyboardInterrupt
+
+    with pytest.raises(SystemExit) as info:
+        cli.entry(plain_ctrl_c, "python -m trainers.x")
+    assert info.value.code == 130 and len(capsys.readouterr().err.strip().splitlines()) == 1

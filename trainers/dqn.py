@@ -22,6 +22,12 @@ eval_episodes noisy episodes (seeded with eval_seed; the first episode of each r
 env's "success", or on the car reaching the step limit). The run directory holds config.json,
 checkpoint.pt (and .prev.pt), history.json (a row per iteration), policy.pt (see load_policy), figures, and
 metrics.json (what main returns; written last).
+
+A config file (--config, or the config.json of a run resumed) is checked against CONFIG_SCHEMA, key by key, and
+its values are used as values (never turned back into command-line words); the memory the run needs is checked
+against the machine's (memory_needed) before anything is written; the run holds its directory's lock (one
+writer) until metrics.json is written; Ctrl-C ends it with one line naming the last checkpoint and the
+--resume command, exit code 130.
 """
 
 from __future__ import annotations
@@ -47,13 +53,32 @@ from envs.car import CarEnv
 from envs.grid import GridNavEnv
 from torchpf import KalmanFilterTransform, ParticleFilterTransform
 from trainers import cli
-from trainers.rundir import CoreShare, RunDir, RunError, capture_rng, check_types, restore_rng, seed_everything
+from trainers.rundir import (
+    CONFIG,
+    Anything,
+    CoreShare,
+    Float,
+    Int,
+    ListOf,
+    MapOf,
+    Nullable,
+    OneOf,
+    Record,
+    RunDir,
+    RunError,
+    Spec,
+    capture_rng,
+    restore_rng,
+    rng_spec,
+    seed_everything,
+    validate,
+)
 
 PROG = "python -m trainers.dqn"
 DEFAULTS = configs.load("dqn")
 GROUPS = ("env", "collector", "buffer", "network", "loss", "optim", "logging")
 SECTIONS = ("tasks", "compare")  # not flags
-MUTABLE = ("total_frames", "out", "log_every", "figures")  # what a resume may change
+MUTABLE = ("total_frames", "out", "log_every", "figures", "threads")  # what a resume may change (not the results)
 ACTIVATIONS = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}
 GRID_NOISE = ("obs_model", "obs_sigma", "range_sigma", "bearing_sigma", "process_sigma")
 AGENT_INPUT = "agent_input"
@@ -62,11 +87,11 @@ AGENT_INPUT = "agent_input"
 CHOICES = {"task": ("grid", "car"), "filter": ("none", "kf", "pf"), "car_filter": ("radar", "pose"),
            "resampling": ("systematic", "stratified", "multinomial", "residual"), "activation": tuple(ACTIVATIONS),
            "obs_model": ("radar", "cartesian", None), "loss_function": ("l2", "l1", "smooth_l1")}
-TYPES = {"seed": cli.seed_int, "eval_seed": cli.seed_int, "device": cli.device_arg,
+TYPES = {"seed": cli.seed_int, "eval_seed": cli.seed_int, "device": cli.device_arg, "threads": cli.thread_count,
          **dict.fromkeys(("num_envs", "num_particles", "total_frames", "frames_per_batch", "eps_frames", "buffer_size",
                           "batch_size", "hidden", "log_every", "eval_episodes", "eval_episodes_during",
                           "checkpoint_every"), cli.positive_int),
-         **dict.fromkeys(("threads", "init_random_frames", "updates_per_batch", "eval_every"), cli.non_negative_int),
+         **dict.fromkeys(("init_random_frames", "updates_per_batch", "eval_every"), cli.non_negative_int),
          **dict.fromkeys(("ess_threshold", "eps_init", "eps_end", "gamma", "tau"), cli.unit_float),
          **dict.fromkeys(("obs_sigma", "range_sigma", "bearing_sigma", "lr", "reward_scale"), cli.positive_float),
          **dict.fromkeys(("process_sigma", "angle_noise", "distance_noise", "max_grad_norm"), cli.non_negative_float)}
@@ -86,23 +111,28 @@ def fail(message: str):
     cli.fail(PROG, message)
 
 
-def as_flags(cfg: dict, where: str, group: str | None = None) -> list[str]:
-    """A (partial, grouped) config as the command line that sets it, so a file gets every check a flag gets."""
-    argv = []
-    for key, value in cfg.items():
-        flag = f"--{key.replace('_', '-')}"
-        if key not in (DEFAULTS[group] if group else DEFAULTS):
-            home = next((f" (it belongs under {g}:)" for g in GROUPS if key in DEFAULTS[g]), "")
-            fail(f"{where}: unknown key {(f'{group}.' if group else '') + key!r}{home}")
-        if key in GROUPS and isinstance(value, dict):
-            argv += as_flags(value, where, key)
-        elif isinstance(value, bool):
-            argv.append(flag if value else f"--no-{flag[2:]}")
-        elif isinstance(value, list):
-            argv += [flag, *map(str, value)]
-        elif key not in SECTIONS:
-            argv.append(f"{flag}={'null' if value is None else value}")
-    return argv
+def _spec(key: str, default) -> Spec:
+    """The schema of one key: what its flag accepts (its type or choices), as a value in a file."""
+    return cli.value_spec(TYPES.get(key, str), default, CHOICES.get(key))
+
+
+def _belongs(key: str) -> str:
+    return next((f"it belongs under {g}:" for g in GROUPS if key in DEFAULTS[g]), "")
+
+
+CONFIG_SCHEMA = Record(
+    {k: _spec(k, v) for k, v in DEFAULTS.items() if k not in GROUPS + SECTIONS}
+    | {g: Record({k: _spec(k, v) for k, v in DEFAULTS[g].items()}, hint=_belongs) for g in GROUPS}
+    | {"tasks": Record({t: Record({"reward_scale": Float(0, lo_open=True)}) for t in DEFAULTS["tasks"]}),
+       "compare": Record({"filters": ListOf(OneOf(*CHOICES["filter"]), min_len=1), "seeds": Int(1)})},
+    name="a config of python -m trainers.dqn", hint=_belongs)
+"""What a config holds (configs/dqn.yaml's keys, grouped): ``config.json`` all of it, a ``--config`` file any part."""
+
+
+def flat(config: dict) -> dict:
+    """A (partial, grouped) config's flag keys and values: ``{"num_envs": 8, ...}``."""
+    return {k: v for k, v in config.items() if k not in GROUPS + SECTIONS} | {
+        k: v for g in GROUPS for k, v in (config.get(g) or {}).items()}
 
 
 def make_parser(prog: str = PROG) -> cli.OneLineParser:
@@ -110,7 +140,7 @@ def make_parser(prog: str = PROG) -> cli.OneLineParser:
     parser.add_argument("--config", type=lambda path: (path, cli.yaml_file(path)), metavar="FILE",
                         help="YAML file of configs/dqn.yaml keys (grouped) to override")
     parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint; only "
-                        "--total-frames, --log-every and --figures may differ from its config.json")
+                        "--total-frames, --log-every, --figures and --threads may differ from its config.json")
     parser.add_argument("--overwrite", action="store_true", help="start afresh even if --out holds another run")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     titled = {g: parser.add_argument_group(f"{g} (configs/dqn.yaml {g}:)") for g in GROUPS}
@@ -128,27 +158,32 @@ def make_parser(prog: str = PROG) -> cli.OneLineParser:
 
 def parse(argv: list[str]) -> tuple[argparse.Namespace, dict, RunDir | None]:
     """``(args, config, run)``: the settings, the config to save (grouped as configs/dqn.yaml) and, when resuming,
-    the run. Bad values exit with one line (code 2) before anything is written."""
+    the run. A config file's values (``--config``, or the resumed ``config.json``) are checked against
+    :data:`CONFIG_SCHEMA` and become the flags' defaults as values; the flags given are parsed as words. Bad
+    values, or a run that would not fit in memory, exit with one line (code 2) before anything is written."""
     first = make_parser().parse_args(argv)
-    run = None
-    where, base = ("--config", {}) if first.config is None else (f"--config {first.config[0]}", first.config[1])
+    run, base, where = None, {}, "--config"
     try:
         if first.resume is not None:
             if first.config is not None:
                 fail("--config cannot be given with --resume (a run keeps its config.json)")
-            run, base = RunDir.resume(first.resume, DEFAULTS)
-            where = str(run.file("config.json"))
-        check_types(base, DEFAULTS, where)
+            run, base = RunDir.resume(first.resume, CONFIG_SCHEMA)
+            where = str(run.file(CONFIG))
+        elif first.config is not None:
+            where = f"--config {first.config[0]}"
+            base = validate(first.config[1], CONFIG_SCHEMA, where, partial=True)
     except RunError as exc:
         fail(str(exc))
-    stored = make_parser(f"{PROG}: {where}").parse_args(as_flags(base, where))  # the file's values, checked
-    args = make_parser().parse_args(as_flags(base, where) + argv)
+    stored = flat(base)
+    parser = make_parser()
+    parser.set_defaults(**stored)
+    args = parser.parse_args(argv)
     if run is not None:
         args.out = first.resume
-        changed = [k for k in DEFAULTS_FLAT if getattr(args, k) != getattr(stored, k) and k not in MUTABLE]
+        changed = [k for k in DEFAULTS_FLAT if getattr(args, k) != stored[k] and k not in MUTABLE]
         if changed:
             fail(f"--{changed[0].replace('_', '-')} {getattr(args, changed[0])}: a resumed run keeps its config "
-                 f"({getattr(stored, changed[0])!r}); only --total-frames, --log-every and --figures may change")
+                 f"({stored[changed[0]]!r}); only --total-frames, --log-every, --figures and --threads may change")
     sections = {s: {**DEFAULTS[s], **base.get(s, {})} for s in SECTIONS}
     if args.reward_scale is None:
         args.reward_scale = sections["tasks"].get(args.task, {}).get("reward_scale")
@@ -158,9 +193,45 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, dict, RunDir | None]:
         fail("--filter kf: the car's radar readings have no linear-Gaussian model; use none or pf")
     if args.frames_per_batch % args.num_envs:
         fail(f"--frames-per-batch {args.frames_per_batch}: expected a multiple of --num-envs {args.num_envs}")
+    try:
+        cli.check_memory(memory_needed(args))
+    except ValueError as exc:
+        fail(f"{where}: {exc}" if run is not None else str(exc))
     given = vars(args)
     config = {k: {kk: given[kk] for kk in v} if k in GROUPS else given.get(k, v) for k, v in DEFAULTS.items()}
     return args, config | sections, run
+
+
+def settings(config: dict, prog: str = PROG) -> argparse.Namespace:
+    """The settings a saved run's ``config`` (checked against :data:`CONFIG_SCHEMA` by the caller) stands for."""
+    parser = make_parser(prog)
+    parser.set_defaults(**flat(config))
+    return parser.parse_args([])
+
+
+FRAME_BYTES = 150  # a floor per frame in the replay buffer (measured: 166 bytes raw on the grid to 460 on the car)
+ENV_BYTES = 256  # a floor per env row
+PARTICLE_BYTES = 64  # a floor per particle in the filter's step (measured: ~116 bytes for a 2-D state)
+
+
+def memory_needed(args: argparse.Namespace) -> dict[str, float]:
+    """A floor of the memory a run holds, by what it comes from, each named by its counts (see
+    :func:`trainers.cli.check_memory`): the replay buffer, the envs (with their particle clouds), the networks
+    with their target copy, gradients and Adam's two moments, and one batch of activations."""
+    particles = (args.num_particles or 30) if args.filter == "pf" else 0  # 30: the car radar filter's, the fewest
+    row = f"({ENV_BYTES} bytes" + (f" + num_particles {particles} x {PARTICLE_BYTES} bytes)" if particles else ")")
+    per_row = ENV_BYTES + particles * PARTICLE_BYTES
+    widths = [3, *args.hidden, 24]
+    weights = sum(a * b + b for a, b in zip(widths, widths[1:]))
+    return {f"the replay buffer: buffer_size {args.buffer_size} x {FRAME_BYTES} bytes": args.buffer_size * FRAME_BYTES,
+            f"a collected batch: frames_per_batch {args.frames_per_batch} x {FRAME_BYTES} bytes":
+                args.frames_per_batch * FRAME_BYTES,
+            f"the training env: num_envs {args.num_envs} x {row}": args.num_envs * per_row,
+            f"the evaluation envs: eval_episodes {args.eval_episodes} + eval_episodes_during "
+            f"{args.eval_episodes_during} x {row}": (args.eval_episodes + args.eval_episodes_during) * per_row,
+            f"the networks: hidden {list(args.hidden)} -> {weights} weights x 4 bytes x 5": weights * 20,
+            f"a gradient step: batch_size {args.batch_size} x hidden {max(args.hidden)} x 4 bytes x 8":
+                args.batch_size * max(args.hidden) * 32}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -248,8 +319,7 @@ def evaluate(env: TransformedEnv, actor: QValueActor, seed: int) -> dict:
 def load_policy(run_dir: str | Path) -> tuple[QValueActor, argparse.Namespace]:
     """The greedy actor a finished run saved (``policy.pt``) and the run's settings."""
     run = RunDir(run_dir)
-    where = str(run.file("config.json"))
-    args = make_parser(f"{PROG}: {where}").parse_args(as_flags(run.read_json("config.json"), where))
+    args = settings(run.read_json(CONFIG, CONFIG_SCHEMA), f"{PROG}: {run.file(CONFIG)}")
     env = make_env(args, 1, args.seed)
     actor = make_actor(args, env)
     actor.load_state_dict(run.load_tensors("policy.pt", map_location=args.device))
@@ -264,42 +334,96 @@ def _mean(x: torch.Tensor) -> float | None:
 # ---------------------------------------------------------------------------------------------------
 # training
 # ---------------------------------------------------------------------------------------------------
+RESUMABLE = tuple(f"{g}.{k}" for g in GROUPS for k in MUTABLE if k in DEFAULTS[g]) + tuple(
+    k for k in MUTABLE if k in DEFAULTS)  # the dotted config keys a resume may change
+CHECKPOINT_SCHEMA = Record({
+    "actor": MapOf(Anything()), "loss": MapOf(Anything()), "explore": MapOf(Anything()),
+    "optim": Record({"state": MapOf(Anything(), key_type=int), "param_groups": ListOf(MapOf(Anything()))}),
+    "frames": Int(0), "iteration": Int(0), "history": ListOf(MapOf(Anything())), "rng": rng_spec(),
+    "replay": Nullable(MapOf(Anything()))}, name="a checkpoint of python -m trainers.dqn")
+"""What a checkpoint holds (see ``train``); :func:`check_checkpoint` matches it against the run's networks."""
+
+
+def make_learner(args: argparse.Namespace, env: TransformedEnv) -> dict:
+    """The run's learning parts, fresh: ``actor`` (QValueActor), ``explore`` (EGreedyModule), ``policy`` (both),
+    ``loss`` (DQNLoss with its target network), ``target`` (SoftUpdate), ``optim`` (Adam), ``buffer`` (replay)."""
+    actor = make_actor(args, env)
+    explore = EGreedyModule(env.action_spec_unbatched, eps_init=args.eps_init, eps_end=args.eps_end,
+                            annealing_num_steps=args.eps_frames, device=torch.device(args.device))
+    loss_module = DQNLoss(actor, loss_function=args.loss_function, delay_value=True, double_dqn=True,
+                          action_space=env.action_spec_unbatched)
+    loss_module.make_value_estimator(gamma=args.gamma)
+    return {"actor": actor, "explore": explore, "policy": TensorDictSequential(actor, explore), "loss": loss_module,
+            "target": SoftUpdate(loss_module, tau=args.tau), "optim": torch.optim.Adam(loss_module.parameters(),
+                                                                                       lr=args.lr),
+            "buffer": TensorDictReplayBuffer(storage=LazyTensorStorage(args.buffer_size, device="cpu"),
+                                             batch_size=args.batch_size)}
+
+
+SAVED = ("actor", "loss", "optim", "explore")  # the parts whose state_dict a checkpoint holds
+
+
+def check_checkpoint(state: dict, learner: dict) -> None:
+    """``ValueError`` when a checkpoint does not fit the run: its networks' tensors (names and shapes) or its
+    optimiser's parameter groups differ from the run's fresh ones, or its history from its counters."""
+    for name in ("actor", "loss", "explore"):
+        want = {k: tuple(v.shape) for k, v in learner[name].state_dict().items() if isinstance(v, torch.Tensor)}
+        got = {k: tuple(v.shape) for k, v in state[name].items() if isinstance(v, torch.Tensor)}
+        if want != got:
+            key = next(iter(sorted(set(want) ^ set(got)) or [k for k in want if want[k] != got[k]]))
+            raise ValueError(f"{name}.{key} is {list(got[key]) if key in got else 'missing'}, the run's network "
+                             f"has {list(want[key]) if key in want else 'no such tensor'}")
+    groups = [len(g["params"]) for g in learner["optim"].state_dict()["param_groups"]]
+    if [len(g.get("params", ())) for g in state["optim"]["param_groups"]] != groups:
+        raise ValueError("optim holds other parameter groups than the run's optimiser")
+    history = state["history"]
+    if len(history) != state["iteration"] or (history and (history[-1].get("frames") != state["frames"] or not
+                                                           isinstance(history[-1].get("wall"), (int, float)))):
+        raise ValueError(f"history has {len(history)} rows for iteration {state['iteration']}")
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Train (or resume) one DQN run; returns its metrics, also written to ``OUT/metrics.json``."""
+    # 1. Everything checked before anything is written: flags, config files, memory (parse), then the envs.
     args, config, run = parse(sys.argv[1:] if argv is None else list(argv))
     log = (lambda text: None) if args.quiet else (lambda text: print(text, flush=True))
-    share = CoreShare(args.threads)
     seed_everything(args.seed)
-    device = torch.device(args.device)
     try:  # the envs' own checks (noise values, a track file) fail here, before anything is written
         env = make_env(args, args.num_envs, args.seed)
         eval_env = make_env(args, args.eval_episodes_during, args.eval_seed)
     except (ValueError, OSError) as exc:
         fail(str(exc))
-    state = None
-    try:
-        if run is None:
-            cli.writable_dir(args.out, PROG)
-            run = RunDir.start(args.out, config, overwrite=args.overwrite)
-        else:
-            state = run.load_checkpoint("cpu", mutable=tuple(f"{g}.{k}" for g in GROUPS for k in MUTABLE))
-            if config != run.read_json("config.json"):
-                run.write_json("config.json", config)  # a longer run, a moved directory
-    except RunError as exc:
-        fail(str(exc))
+    out = cli.writable_dir(args.out, PROG) if run is None else run.path
+    # 2. One writer from here until metrics.json: a fresh run's config.json, or the checkpoint resumed.
+    with cli.hold(PROG, out):
+        learner = make_learner(args, env)
+        state = None
+        try:
+            if run is None:
+                run = RunDir.start(out, config, overwrite=args.overwrite)
+            else:
+                state = run.load_checkpoint("cpu", mutable=RESUMABLE, schema=CHECKPOINT_SCHEMA,
+                                            check=lambda s: check_checkpoint(s, learner))
+                if config != run.read_json(CONFIG):
+                    run.write_json(CONFIG, config)  # a longer run, a moved directory
+        except RunError as exc:
+            fail(str(exc))
+        share = CoreShare(args.threads)
+        try:
+            return train(args, run, env, eval_env, learner, state, share, log)
+        except KeyboardInterrupt:
+            raise cli.interrupted(PROG, run.path) from None
+        finally:
+            share.close()
 
-    actor = make_actor(args, env)
-    explore = EGreedyModule(env.action_spec_unbatched, eps_init=args.eps_init, eps_end=args.eps_end,
-                            annealing_num_steps=args.eps_frames, device=device)
-    policy = TensorDictSequential(actor, explore)
-    loss_module = DQNLoss(actor, loss_function=args.loss_function, delay_value=True, double_dqn=True,
-                          action_space=env.action_spec_unbatched)
-    loss_module.make_value_estimator(gamma=args.gamma)
-    target_updater = SoftUpdate(loss_module, tau=args.tau)
-    optim = torch.optim.Adam(loss_module.parameters(), lr=args.lr)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(args.buffer_size, device="cpu"),
-                                    batch_size=args.batch_size)
-    modules = {"actor": actor, "loss": loss_module, "optim": optim, "explore": explore}
+
+def train(args: argparse.Namespace, run: RunDir, env: TransformedEnv, eval_env: TransformedEnv, learner: dict,
+          state: dict | None, share: CoreShare, log) -> dict:
+    """The run itself (see the module docstring): from ``state`` (a checkpoint) or afresh, collect and learn,
+    checkpoint, evaluate, write the run's files; returns the metrics."""
+    device = torch.device(args.device)
+    actor, explore, loss_module, optim, buffer = (learner[k] for k in ("actor", "explore", "loss", "optim", "buffer"))
+    modules = {name: learner[name] for name in SAVED}
     frames, iteration, history = 0, 0, []
     if state is not None:
         for name, module in modules.items():
@@ -318,7 +442,7 @@ def main(argv: list[str] | None = None) -> dict:
     while iteration < batches:  # one collector per checkpoint interval, each starting fresh episodes
         seed_env(env, args.seed + frames)
         segment = min(per_checkpoint - iteration % per_checkpoint, batches - iteration) * args.frames_per_batch
-        collector = Collector(env, policy, frames_per_batch=args.frames_per_batch, total_frames=segment,
+        collector = Collector(env, learner["policy"], frames_per_batch=args.frames_per_batch, total_frames=segment,
                               init_random_frames=max(0, args.init_random_frames - frames), device=device,
                               storing_device=device)
         mark = time.perf_counter()
@@ -337,7 +461,7 @@ def main(argv: list[str] | None = None) -> dict:
                     if args.max_grad_norm > 0:
                         torch.nn.utils.clip_grad_norm_(loss_module.parameters(), args.max_grad_norm)
                     optim.step()
-                    target_updater.step()
+                    learner["target"].step()
                     losses.append(loss.detach())
             done = data["next", "done"].reshape(-1)
             row = {"iteration": iteration, "frames": frames, "eps": float(explore.eps),
@@ -374,11 +498,10 @@ def main(argv: list[str] | None = None) -> dict:
         from trainers.plots import dqn_run_figures
         dqn_run_figures(run.path)
     run.write_json("metrics.json", metrics)
-    share.close()
     log(f"greedy policy over {metrics['episodes']} noisy episodes: success {metrics['success_rate']:.3f}, "
         f"return {metrics['mean_return']:.1f}, obs RMSE {metrics['obs_rmse']:.3f} -> {run.path}")
     return metrics
 
 
 if __name__ == "__main__":
-    main()
+    cli.entry(main, PROG)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from trainers.rundir import METRICS, RunDir, RunError, json_ready, read_json, write_json
+from trainers.rundir import METRICS, RunDir, RunError, holds_files, json_ready, read_json, write_json
 
 TRAINERS = ("qtable", "neat", "dqn")
 
@@ -107,7 +107,7 @@ def mismatch(unit: Unit) -> str | None:
 def refuse_mismatched(units: list[Unit]) -> None:
     """Raise :class:`UnitMismatch` (one line: the first such unit, and how many) when any unit's directory holds
     runs it did not make (:func:`mismatch`)."""
-    bad = [(u, why) for u in units if u.out.is_dir() and any(u.out.iterdir()) and (why := mismatch(u))]
+    bad = [(u, why) for u in units if u.out.is_dir() and holds_files(u.out) and (why := mismatch(u))]
     if bad:
         more = f" (and {len(bad) - 1} more units)" if len(bad) > 1 else ""
         raise UnitMismatch(f"{bad[0][0].name}: {bad[0][1]}{more}; pass --rerun-mismatched to run them again, "
@@ -123,7 +123,7 @@ def run_unit(unit: Unit, rerun_mismatched: bool = False) -> dict:
     unit runs again from scratch over them.
     """
     runs = [RunDir(path) for _, path in unit.runs()]
-    found = unit.out.is_dir() and any(unit.out.iterdir())
+    found = unit.out.is_dir() and holds_files(unit.out)
     why = mismatch(unit) if found else None
     if why is not None and not rerun_mismatched:
         raise UnitMismatch(f"{unit.name}: {why}; pass --rerun-mismatched to run it again over them")

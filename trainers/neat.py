@@ -30,13 +30,17 @@ Choices where the paper is silent:
 Run directory: ``config.json``, ``neat.ini`` (the neat-python config used), ``checkpoint.pt`` (and
 ``checkpoint.prev.pt``; data only, after every generation), ``history.json`` (a row per generation),
 ``winner.json`` (the genome as data, its network), ``winner_trajectory.npy`` (``[T, 2]`` px),
-``fitness.png``, ``trajectory.png``, and ``metrics.json`` last.
+``fitness.png``, ``trajectory.png``, and ``metrics.json`` last. A config file (``--config``, or the
+``config.json`` resumed) is checked against :func:`config_schema`, its values used as values (never turned
+into command-line words); the memory the run needs is checked before anything is written
+(:func:`memory_needed`); each run directory (and the directory of several seeds' runs) is written by one
+process, which holds its lock until ``metrics.json``; Ctrl-C ends a run with one line naming the last
+checkpoint and the ``--resume`` command, exit code 130.
 """
 
 from __future__ import annotations
 
 import functools
-import os
 import sys
 import time
 from pathlib import Path
@@ -50,7 +54,7 @@ from trainers import cli, neat_batch, neat_state, plots, rundir
 from trainers.feed_forward import network_to_dict
 from trainers.neat_batch import MUTABLE, SeedRun
 from trainers.neat_state import load_config, read_ini
-from trainers.rundir import CONFIG, METRICS, RunDir, RunError
+from trainers.rundir import CONFIG, METRICS, Float, Int, MapOf, Nullable, Record, RunDir, RunError, Str, validate
 
 PROG = "python -m trainers.neat"
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
@@ -58,7 +62,7 @@ CAR = ("heading_noise", "speed_noise", "start_spread", "start_heading_spread", "
        "filter_map_blur")  # the car's settings that make it differ from the filters' model (all 0: the paper's car)
 EXPERIMENT = ("neat_config", "filter", "pf_model", "track", "angle_noise", "distance_noise", "max_steps",
               "generations", "episodes_per_genome", "pop_size", "retest_angle_noise", "retest_distance_noise",
-              "retest_episodes", "seed", "device", "dtype", *CAR)
+              "retest_episodes", "seed", "device", "dtype", *CAR, "radar_model")
 MAX_GENERATIONS = configs.load("neat")["max_generations"]  # the paper's upper bound
 
 
@@ -71,12 +75,20 @@ def defaults() -> dict:
                 "distance_noise": float(task["noise"]["distance_noise"]), "pop_size": None} | {k: car[k] for k in CAR}
 
 
-def config_words(user: dict | None) -> list[str]:
-    """A ``--config`` file's values as the flags they stand for, so that each goes through its flag's checks."""
-    for key in user or {}:
-        if key not in defaults():
-            cli.fail(PROG, f"--config: unknown key {key!r}; expected one of {sorted(defaults())}")
-    return [w for k, v in (user or {}).items() if v is not None for w in (f"--{k.replace('_', '-')}", str(v))]
+NEAT_SECTIONS = MapOf(MapOf(Str(r"[^\n\r]*", expected="a one-line string"), keys=r"[A-Za-z_][\w.]*"),
+                      keys=r"[A-Za-z_][\w ]*")  # neat-python's ini as {section: {key: text}}, nothing to inject
+
+
+def config_schema(saved: bool) -> Record:
+    """What a config holds, each key as its flag accepts it (with the bounds ``main`` checks after parsing):
+    a ``--config`` file any of the flags' keys (the experiment's and ``threads``); ``config.json`` (``saved``)
+    every key of the experiment, the input scale and the neat-python sections it ran with."""
+    bounds = {"generations": Int(1, MAX_GENERATIONS), "pop_size": Nullable(Int(2, cli.SEED_MAX))}
+    keys = EXPERIMENT if saved else (*EXPERIMENT, "threads")
+    schema = cli.parser_schema(build_parser(defaults()), keys, bounds, name="a config of python -m trainers.neat")
+    if saved:
+        schema.fields |= {"input_scale": Float(0, lo_open=True), "neat": NEAT_SECTIONS}
+    return schema
 
 
 def build_parser(d: dict) -> cli.OneLineParser:
@@ -87,8 +99,11 @@ def build_parser(d: dict) -> cli.OneLineParser:
                    help="the net's inputs: raw readings, the true ones (the upper bound), dead reckoning from the "
                         "start (the pose filter without its measurement update), the particle filter of --pf-model, "
                         "or the per-radar Kalman filter")
-    p.add_argument("--pf-model", choices=["radar", "pose"], default=d["pf_model"],
-                   help="the particle filter's model: one filter per radar, or the pose on the map")
+    p.add_argument("--pf-model", choices=["radar", "pose", "learned"], default=d["pf_model"],
+                   help="the particle filter's model: one filter per radar, the pose on the map, or one filter per "
+                        "radar with the prediction of --radar-model")
+    p.add_argument("--radar-model", default=d["radar_model"],
+                   help="--pf-model learned: the model.pt that python -m trainers.radar_model wrote")
     p.add_argument("--track", default=d["track"], help="a built-in track name or a PNG map")
     p.add_argument("--angle-noise", type=cli.non_negative_float, default=d["angle_noise"], help="deg")
     p.add_argument("--distance-noise", type=cli.non_negative_float, default=d["distance_noise"], help="px")
@@ -120,8 +135,9 @@ def build_parser(d: dict) -> cli.OneLineParser:
                        help="several runs side by side in one batched env, each in OUT/seed-<k>/")
     p.add_argument("--device", type=cli.device_arg, default=d["device"], help="of the env, filter and networks")
     p.add_argument("--dtype", choices=sorted(DTYPES), default=d["dtype"], help="of the batched networks")
-    p.add_argument("--threads", type=cli.non_negative_int, default=d["threads"],
-                   help="torch CPU threads (0: an even share of torch's default among the runs on the machine)")
+    p.add_argument("--threads", type=cli.thread_count, default=d["threads"],
+                   help="torch CPU threads, at most the machine's CPU count (0: an even share of torch's default "
+                        "among the runs on the machine)")
     p.add_argument("--out", type=Path, default=None,
                    help="run directory (default runs/neat-<filter>-s<seed>, or runs/neat-<filter>-seeds)")
     p.add_argument("--resume", type=Path, default=None, help="continue the run in this directory, as saved")
@@ -143,13 +159,14 @@ def seed_dirs(path: Path) -> dict[int, Path]:
     return dict(sorted(dirs.items()))
 
 
-def open_saved(path: Path, defaults: dict) -> tuple[list[tuple[RunDir, dict]], bool]:
-    """The saved run in ``path`` and its config, or each seed's of a run of several seeds (whose configs may
-    differ in the seed and the length alone); and whether it is a run of several seeds."""
+def open_saved(path: Path) -> tuple[list[tuple[RunDir, dict]], bool]:
+    """The saved run in ``path`` and its config (checked against :func:`config_schema`), or each seed's of a run
+    of several seeds (whose configs may differ in the seed and the length alone); and whether it is a run of
+    several seeds."""
     dirs = {} if (Path(path) / CONFIG).exists() else seed_dirs(path)
     if not dirs:
-        return [RunDir.resume(path, defaults=defaults)], False
-    saved = [RunDir.resume(p, defaults=defaults) for p in dirs.values()]
+        return [RunDir.resume(path, config_schema(saved=True))], False
+    saved = [RunDir.resume(p, config_schema(saved=True)) for p in dirs.values()]
     for seed, (run, cfg) in zip(dirs, saved):
         if cfg.get("seed") != seed:
             raise RunError(f"{run.file(CONFIG)}: seed {cfg.get('seed')!r}, expected {seed} (the directory's)")
@@ -177,23 +194,47 @@ def run_seeds(args, d: dict, saved, several: bool) -> list[int]:
     return seeds
 
 
-def new_run_dirs(args, seeds: list[int]) -> list[Path]:
-    """Where each seed's new run goes: ``--out`` itself for ``--seed``, ``--out/seed-<k>`` for ``--seeds``."""
+def new_run_dirs(args, seeds: list[int]) -> tuple[Path, list[Path]]:
+    """``--out`` (created) and where each seed's new run goes: ``--out`` itself for ``--seed``,
+    ``--out/seed-<k>`` for ``--seeds``."""
     if args.seeds is None:
-        return [cli.writable_dir(args.out or f"runs/neat-{args.filter}-s{args.seed}", PROG)]
+        out = cli.writable_dir(args.out or f"runs/neat-{args.filter}-s{args.seed}", PROG)
+        return out, [out]
     out = cli.writable_dir(args.out or f"runs/neat-{args.filter}-seeds", PROG)
     if (out / CONFIG).exists():
         raise RunError(f"{out}: holds a run of one seed; a run of several seeds needs another --out")
     dirs = [out / f"seed-{k}" for k in seeds]
     for p in dirs:  # all refused before any is written
-        if p.exists() and (not p.is_dir() or any(p.iterdir())) and not args.overwrite:
+        if p.exists() and (not p.is_dir() or rundir.holds_files(p)) and not args.overwrite:
             raise RunError(f"{p}: already holds a run; pass --resume {out} to continue it or --overwrite to replace it")
-    return dirs
+    return out, dirs
+
+
+CAR_BYTES = 512  # a floor per car of the batched env (its pose, readings, progress, flags)
+PARTICLE_BYTES = 16  # a floor per particle of a filter's state and weight
+
+
+def memory_needed(args, seeds: int, pop_size: int) -> dict[str, float]:
+    """A floor of the memory the runs hold, by what it comes from, each named by its counts (see
+    :func:`trainers.cli.check_memory`): the batched env of every genome's episodes and the re-test env (each car
+    with its filter's particles), and the genomes."""
+    filters = configs.load("car")["filter"]
+    particles = {"pf": 5 * filters["radar"]["num_particles"], "learned": 5 * filters["radar"]["num_particles"],
+                 "pose": filters["pose"]["num_particles"]}.get(arm(args), 0)
+    per_car = CAR_BYTES + particles * PARTICLE_BYTES
+    car = f"({CAR_BYTES} bytes" + (f" + {particles} particles x {PARTICLE_BYTES} bytes)" if particles else ")")
+    cars = seeds * pop_size * args.episodes_per_genome
+    return {f"the env: {seeds} seed(s) x pop_size {pop_size} x episodes_per_genome {args.episodes_per_genome} cars "
+            f"x {car}": cars * per_car,
+            f"the re-test env: {seeds} seed(s) x retest_episodes {args.retest_episodes} cars x {car}":
+                seeds * args.retest_episodes * per_car,
+            f"the genomes: {seeds} seed(s) x pop_size {pop_size} x 4 kB": seeds * pop_size * 4000}
 
 
 def arm(args) -> str:
-    """The arm of ``envs.car_arms`` the flags name: ``--filter``; ``pf`` with ``--pf-model pose`` is ``pose``."""
-    return "pose" if args.filter == "pf" and args.pf_model == "pose" else args.filter
+    """The arm of ``envs.car_arms`` the flags name: ``--filter``; ``pf`` with ``--pf-model pose`` (``learned``) is
+    ``pose`` (``learned``)."""
+    return args.pf_model if args.filter == "pf" and args.pf_model in ("pose", "learned") else args.filter
 
 
 def main(argv: list[str] | None = None, make_env=None) -> dict:
@@ -211,10 +252,12 @@ def main(argv: list[str] | None = None, make_env=None) -> dict:
     d, saved, several = defaults(), None, False
     try:
         if known.resume is not None:
-            saved, several = open_saved(known.resume, {k: d[k] for k in EXPERIMENT})
-            d |= {k: saved[0][1][k] for k in EXPERIMENT if k in saved[0][1]}
-        args = build_parser(d).parse_args(config_words(known.config) + argv)
-        share = rundir.CoreShare(args.threads)
+            saved, several = open_saved(known.resume)
+            d |= {k: saved[0][1][k] for k in EXPERIMENT}
+        if known.config is not None:  # its values, checked, are the flags' defaults (as values, never as words)
+            d |= {k: v for k, v in validate(known.config, config_schema(saved=False), "--config", partial=True).items()
+                  if v is not None}
+        args = build_parser(d).parse_args(argv)
         seeds = run_seeds(args, d, saved, several)
         cfg = {k: getattr(args, k) for k in EXPERIMENT} | {"input_scale": configs.load("car")["radar"]["input_scale"]}
         if saved is None:
@@ -233,8 +276,16 @@ def main(argv: list[str] | None = None, make_env=None) -> dict:
             cli.fail(PROG, f"--generations {args.generations}: expected at most {MAX_GENERATIONS} (the paper's bound)")
         if args.pop_size is not None and args.pop_size < 2:
             cli.fail(PROG, f"--pop-size {args.pop_size}: expected at least 2")
+        pop_size = args.pop_size or int(cfg["neat"].get("NEAT", {}).get("pop_size", "1"))
+        try:
+            cli.check_memory(memory_needed(args, len(seeds), pop_size))
+        except ValueError as e:  # the counts of a resumed run come from its config.json
+            raise ValueError(f"{saved[0][0].file(CONFIG)}: {e}" if saved is not None else str(e)) from None
+
         def evaluator_at(angle_noise, distance_noise):  # the arm's env at a noise level, for batches of cars
             car = {k: getattr(args, k) for k in CAR} | {"filter_map_shift": tuple(args.filter_map_shift)}
+            if arm(args) == "learned":
+                car["radar_model"] = args.radar_model
             factory = functools.partial(make_env or car_env, arm(args), track=args.track, angle_noise=angle_noise,
                                         distance_noise=distance_noise, max_steps=args.max_steps, device=args.device,
                                         **car)
@@ -243,24 +294,43 @@ def main(argv: list[str] | None = None, make_env=None) -> dict:
 
         evaluator = evaluator_at(args.angle_noise, args.distance_noise)
         evaluator.env(1)  # a bad --track fails here, before the run directory is touched
-        # 2. The run directories: new ones (refusing another run's unless --overwrite), or the saved state.
-        labels = [f"seed {k:>{len(str(max(seeds)))}}  " if args.seeds is not None or several else "" for k in seeds]
-        if saved is None:
-            runs = [SeedRun.start(path, cfg | {"seed": k}, neat_path(args.neat_config), args.overwrite, args.quiet,
-                                  label) for path, k, label in zip(new_run_dirs(args, seeds), seeds, labels)]
-        else:
-            runs = [SeedRun.resume(run, cfg | {"seed": old["seed"]}, args.quiet, label)
-                    for (run, old), label in zip(saved, labels)]
-            for r in runs:
-                if args.generations < r.population.generation:
-                    cli.fail(PROG, f"--generations {args.generations}: the checkpoint in {r.run.path} holds "
-                                   f"{r.population.generation}")
-            for r in runs:
-                r.run.write_json(CONFIG, cfg | {"seed": r.seed})  # a longer --generations is kept
-                r.run.file(METRICS).unlink(missing_ok=True)
-    except ValueError as e:  # RunError, a bad config or track: one line
+        out, dirs = new_run_dirs(args, seeds) if saved is None else (Path(args.resume), [r.path for r, _ in saved])
+    except ValueError as e:  # RunError, a bad config or track, a run too big for the memory: one line
         cli.fail(PROG, e)
 
+    # 2. The run directories, each written by this process alone until its metrics.json is (the directory of
+    #    several seeds' runs too): new ones (refusing another run's unless --overwrite), or the saved state.
+    with cli.hold(PROG, *([out] if args.seeds is not None or several else []), *dirs):
+        labels = [f"seed {k:>{len(str(max(seeds)))}}  " if args.seeds is not None or several else "" for k in seeds]
+        try:
+            if saved is None:
+                runs = [SeedRun.start(path, cfg | {"seed": k}, neat_path(args.neat_config), args.overwrite,
+                                      args.quiet, label) for path, k, label in zip(dirs, seeds, labels)]
+            else:
+                runs = [SeedRun.resume(run, cfg | {"seed": old["seed"]}, args.quiet, label)
+                        for (run, old), label in zip(saved, labels)]
+                for r in runs:
+                    if args.generations < r.population.generation:
+                        cli.fail(PROG, f"--generations {args.generations}: the checkpoint in {r.run.path} holds "
+                                       f"{r.population.generation}")
+                for r in runs:
+                    r.run.write_json(CONFIG, cfg | {"seed": r.seed})  # a longer --generations is kept
+                    r.run.file(METRICS).unlink(missing_ok=True)
+        except ValueError as e:  # RunError, a checkpoint of no use and none to fall back to: one line
+            cli.fail(PROG, e)
+        share = rundir.CoreShare(args.threads)
+        try:
+            metrics = evolve_and_finish(runs, args, evaluator, evaluator_at(args.retest_angle_noise,
+                                                                            args.retest_distance_noise))
+        except KeyboardInterrupt:
+            raise cli.interrupted(PROG, out, runs=dirs) from None
+        finally:
+            share.close()
+    return metrics if args.seeds is not None or several else metrics[runs[0].seed]
+
+
+def evolve_and_finish(runs: list[SeedRun], args, evaluator, higher_noise) -> dict[int, dict]:
+    """Evolve every seed's population, re-test the winners and write each seed's files; ``{seed: metrics}``."""
     # 3. Evolution: each seed's neat-python loop; all seeds' genomes evaluated in one batched rollout per generation.
     start = time.perf_counter()
     neat_batch.evolve(runs, evaluator, args.generations)
@@ -269,16 +339,13 @@ def main(argv: list[str] | None = None, make_env=None) -> dict:
     # 4. The winners, side by side: re-tested at the training and the higher noise; their trajectories; the files.
     winners = [[r.population.best_genome] for r in runs]
     draws = [[r.draw_seed() for _ in range(3)] for r in runs]  # in the order a run of one seed draws them
-    higher_noise = evaluator_at(args.retest_angle_noise, args.retest_distance_noise)
     config = runs[0].population.config
     trained = evaluator.returns(winners, config, [s[0] for s in draws], episodes=args.retest_episodes)
     higher = higher_noise.returns(winners, config, [s[1] for s in draws], episodes=args.retest_episodes)
     drives = evaluator.returns(winners, config, [s[2] for s in draws], episodes=1, record_pose=True)
-    metrics = {r.seed: finish(r, args, wall, (trained[i][0], (args.angle_noise, args.distance_noise)),
-                              (higher[i][0], (args.retest_angle_noise, args.retest_distance_noise)), drives[i])
-               for i, r in enumerate(runs)}
-    share.close()
-    return metrics if args.seeds is not None or several else metrics[runs[0].seed]
+    return {r.seed: finish(r, args, wall, (trained[i][0], (args.angle_noise, args.distance_noise)),
+                           (higher[i][0], (args.retest_angle_noise, args.retest_distance_noise)), drives[i])
+            for i, r in enumerate(runs)}
 
 
 def finish(r: SeedRun, args, wall: float, trained, higher, drive) -> dict:
@@ -288,9 +355,13 @@ def finish(r: SeedRun, args, wall: float, trained, higher, drive) -> dict:
     run.write_json("winner.json", {"genome": neat_state.genome_to_data(winner),
                                    "network": network_to_dict(winner, config)})
     returns, poses = drive
-    tmp = run.file(f".winner_trajectory.{os.getpid()}.npy")
-    np.save(tmp, poses[:, 0, :2].cpu().numpy().astype(np.float64))
-    os.replace(tmp, run.file("winner_trajectory.npy"))
+    trajectory = poses[:, 0, :2].cpu().numpy().astype(np.float64)
+
+    def save_trajectory(tmp):
+        with open(tmp, "wb") as f:
+            np.save(f, trajectory)
+
+    rundir.replace_from_temp(run.file("winner_trajectory.npy"), save_trajectory)
     if not args.no_plots:
         noise = f"noise {args.angle_noise:g} deg / {args.distance_noise:g} px"
         plots.neat_fitness({args.filter: [run.path]}, run.file("fitness.png"), title=f"NEAT, {args.filter}, {noise}")
@@ -320,4 +391,4 @@ def finish(r: SeedRun, args, wall: float, trained, higher, drive) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli.entry(main, PROG)

@@ -31,6 +31,15 @@ from trainers.neat_state import ini_text, load_config
 from trainers.rundir import RunDir, RunError
 
 MUTABLE = ("generations",)  # the config key a resumed run may change (to be extended)
+CHECKPOINT_SCHEMA = rundir.Record({
+    "population": rundir.MapOf(rundir.Anything()),  # neat_state.restore_population checks the rest
+    "history": rundir.ListOf(rundir.Record(
+        {"generation": rundir.Int(0), "best": rundir.Float(), "mean": rundir.Float(), "std": rundir.Float(0),
+         "species": rundir.Int(0), "best_genome": rundir.Int(), "best_nodes": rundir.Int(0),
+         "best_connections": rundir.Int(0), "seconds": rundir.Float(0), "env_steps": rundir.Int(0)},
+        optional=("env_steps",))),
+    "rng": rundir.rng_spec(("evaluator",))}, name="a checkpoint of python -m trainers.neat")
+"""What one seed's checkpoint holds (see :class:`GenerationLog`)."""
 
 
 def seed_env(env, seed: int) -> None:
@@ -167,11 +176,14 @@ class SeedRun:
 
     @classmethod
     def resume(cls, run: RunDir, cfg: dict, quiet: bool, label: str) -> SeedRun:
-        """The run in ``run`` as its latest checkpoint left it."""
-        state = run.load_checkpoint(mutable=MUTABLE)
+        """The run in ``run`` as its latest valid checkpoint left it (one that does not fit
+        :data:`CHECKPOINT_SCHEMA`, or whose population does not restore under the run's neat-python config,
+        falls back to the previous one)."""
         rundir.atomic_write_text(run.file("neat.ini"), ini_text(cfg["neat"]))
         config = load_config(run.file("neat.ini"))
         config.pop_size = cfg["pop_size"] or config.pop_size
+        state = run.load_checkpoint(mutable=MUTABLE, schema=CHECKPOINT_SCHEMA,
+                                    check=lambda s: neat_state.restore_population(s["population"], config))
         try:
             population = neat_state.restore_population(state["population"], config)
             resumed = cls(run, cfg["seed"], population, list(state["history"]), state["rng"], quiet, label)

@@ -33,22 +33,27 @@ also the next node. Rewards and success come from the true state. Choices where 
   step, ``metrics.json`` the final ones and their ratio to the truth.
 * Checkpoints hold the Q-table, counters, logs, every RNG state and the carried tensordict (the env's episode
   state, the filter's clouds): ``--resume`` continues bit for bit.
-* Threads: ``threads: 0`` (the default) shares torch's default thread count evenly among the runs of this
-  trainer on the machine and re-counts them as they come and go (:class:`CoreShare`); a run alone keeps
-  torch's default. ``--seeds`` runs its seeds one after another here, or ``--workers`` at once on a local Ray
-  with one thread each; the seeds do not share a batched env (each seed's noise would need its own
-  generator inside one batch, and the particle filter at this batch is throughput-bound: more rows cost
-  proportionally more).
+* Threads: ``threads: 0`` (the default) shares torch's default thread count evenly among the trainers' runs
+  on the machine and re-counts them as they come and go (:class:`CoreShare`); a run alone keeps torch's
+  default; ``--threads`` is at most the machine's CPU count. ``--seeds`` runs its seeds one after another
+  here, or ``--workers`` at once on a local Ray with one thread each; the seeds do not share a batched env
+  (each seed's noise would need its own generator inside one batch, and the particle filter at this batch is
+  throughput-bound: more rows cost proportionally more).
 
 Run directory (default ``runs/qtable-<filter>-<seed>``): ``config.json``, ``checkpoint.pt``, ``episodes.pt``
 (return, success, length per episode), ``q_table.pt``, ``eval.json`` (with the greedy policy's first path),
-``noise_fit.json`` (with ``--fit-noise``), figures, and ``metrics.json`` last.
+``noise_fit.json`` (with ``--fit-noise``), figures, and ``metrics.json`` last. Before anything is written, the
+config (flags, ``--config``, or the ``config.json`` resumed) is checked against :func:`config_schema` and the
+memory the run needs against the machine's (:func:`memory_needed`); the run then holds its directory's lock
+(one writer) until ``metrics.json`` is written. Ctrl-C ends it with one line naming the last checkpoint and
+the ``--resume`` command, exit code 130.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import math
 import shutil
 import sys
 import time
@@ -68,16 +73,27 @@ from trainers.cli import fail
 from trainers.evaluate import FILTERS, base_env, evaluate, make_grid_env
 from trainers.rundir import (
     CONFIG,
+    METRICS,
+    Anything,
+    Bool,
     CoreShare,
+    Float,
+    Int,
+    MapOf,
+    OneOf,
+    Record,
     RunDir,
     RunError,
+    Str,
+    Tensor,
     atomic_write_text,
     capture_rng,
-    check_types,
     config_diff,
     json_ready,
     restore_rng,
+    rng_spec,
     seed_everything,
+    validate,
 )
 from trainers.stats import phase_stats, sliding_mean
 
@@ -94,6 +110,23 @@ def training_defaults() -> dict:
     task = configs.load(cfg["task"])
     cfg["env"] = {k: task[k] if cfg["env"].get(k) is None else cfg["env"][k] for k in ENV_KEYS}
     return {k: v for k, v in cfg.items() if k not in NOT_TRAINING}
+
+
+def config_schema() -> Record:
+    """What a run's config holds: every key of :func:`training_defaults`, its type and range. ``config.json``
+    must hold all of them; a ``--config`` file any of them."""
+    n, positive = cli.SEED_MAX, Float(0, lo_open=True)
+    return Record({
+        "env": Record({"obs_model": OneOf(*OBS_MODELS), "obs_sigma": positive, "range_sigma": positive,
+                       "bearing_sigma": positive, "process_sigma": positive, "require_all_nodes": Bool()}),
+        "filter": OneOf(*FILTERS), "episodes": Int(1, n), "num_particles": Int(1, n), "num_envs": Int(1, n),
+        "noise_guess": positive, "fit_noise": Bool(), "fit_every": Int(1, n), "fit_lr": positive,
+        "alpha": Float(0, 1, lo_open=True), "gamma": Float(0, 1), "epsilon_start": Float(0, 1, lo_open=True),
+        "epsilon_end": Float(0, 1, lo_open=True), "grid_points": Int(2, n), "node_index": Bool(), "seed": Int(0, n),
+        "device": Str(check=cli.check_device, expected="a torch device"), "threads": Int(0, cli.max_threads()),
+        "eval_episodes": Int(1, n), "eval_seed_offset": Int(0, n), "checkpoint_every": Int(1, n),
+        "log_every": Int(1, n), "window": Int(1, n), "cv_zero_tol": Float(0), "confidence": Float(0, 1, True, True),
+        "figures": Bool()}, name="a config of python -m trainers.qtable")
 
 
 def build_parser(d: dict) -> argparse.ArgumentParser:
@@ -136,8 +169,8 @@ def build_parser(d: dict) -> argparse.ArgumentParser:
                        help="one run per seed, each in OUT/seed-<k>/ exactly as --seed k writes it alone")
     p.add_argument("--workers", type=cli.non_negative_int, default=0,
                    help="with --seeds: runs at once on a local Ray, one thread each (0: one after another here)")
-    add("--threads", "torch CPU threads (0: an even share of torch's default among the runs of this trainer on "
-                     "the machine, re-counted while it runs)", type=cli.non_negative_int)
+    add("--threads", "torch CPU threads, at most the machine's CPU count (0: an even share of torch's default "
+                     "among the trainers' runs on the machine, re-counted while it runs)", type=cli.thread_count)
     add("--device", "torch device", type=cli.device_arg)
     p.add_argument("--out", help="run directory (default runs/qtable-<filter>-<seed>, or runs/qtable-<filter>-seeds)")
     p.add_argument("--overwrite", action="store_true", help="replace the run already in --out")
@@ -149,17 +182,20 @@ def build_parser(d: dict) -> argparse.ArgumentParser:
 
 
 def parse_args(argv: list[str]) -> tuple[argparse.Namespace, dict]:
-    """The flags, and the run's config: defaults, then ``--config``, then the flags given."""
+    """The flags, and the run's config: defaults, then ``--config`` (checked against :func:`config_schema`; its
+    ``null`` env values keep the task's), then the flags given."""
     d = training_defaults()
     pre = cli.OneLineParser(prog=PROG, add_help=False)
     pre.add_argument("--config", type=cli.yaml_file)
     given = pre.parse_known_args(argv)[0].config
     if given is not None:
-        unknown = sorted(set(given) - set(d) - set(NOT_TRAINING)) + sorted(set(given.get("env") or {}) - set(ENV_KEYS))
-        if unknown:
-            fail(PROG, f"--config: unknown key {unknown[0]!r} (expected keys of configs/qtable.yaml)")
+        given = {k: v for k, v in given.items() if k not in NOT_TRAINING}
+        if given.get("env") is None:
+            given.pop("env", None)
+        elif isinstance(given["env"], dict):
+            given["env"] = {k: v for k, v in given["env"].items() if v is not None}
         try:
-            check_types(given, d, "--config")
+            validate(given, config_schema(), "--config", partial=True)
         except RunError as exc:
             fail(PROG, exc)
         d = {**d, **{k: v for k, v in given.items() if k in d}, "env": {**d["env"], **(given.get("env") or {})}}
@@ -167,28 +203,76 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, dict]:
     return args, {k: getattr(args, k, v) for k, v in d.items()} | {"env": {k: getattr(args, k) for k in ENV_KEYS}}
 
 
-def check_config(c: dict) -> None:
-    """``ValueError`` naming a value a run cannot use (values from ``--config`` or a resumed run skip the flags)."""
-    lows = {"episodes": 1, "num_envs": 1, "num_particles": 1, "eval_episodes": 1, "checkpoint_every": 1,
-            "log_every": 1, "grid_points": 2, "window": 1, "threads": 0, "eval_seed_offset": 0, "seed": 0}
-    for key, low in lows.items():
-        if not isinstance(c[key], int) or not low <= c[key] <= cli.SEED_MAX:
-            raise ValueError(f"{key} must be an integer in [{low}, {cli.SEED_MAX}], got {c[key]!r}")
-    checks = {"alpha": (0 < c["alpha"] <= 1, "in (0, 1]"), "gamma": (0 <= c["gamma"] <= 1, "in [0, 1]"),
-              "epsilon_start": (0 < c["epsilon_start"] <= 1, "in (0, 1]"),
-              "epsilon_end": (0 < c["epsilon_end"] <= c["epsilon_start"], "in (0, epsilon_start]"),
-              "confidence": (0 < c["confidence"] < 1, "in (0, 1)"), "cv_zero_tol": (c["cv_zero_tol"] >= 0, ">= 0")}
-    for key, (good, expected) in checks.items():
-        if not good:
-            raise ValueError(f"{key} must be {expected}, got {c[key]!r}")
-    cli.check_device(c["device"])
-    if noise_unknown(c):
-        if c["filter"] != "pf":
+def check_config(c: dict, copies: int = 1, where: str | None = None) -> dict:
+    """``ValueError`` (``RunError``) naming a value a run cannot use, before anything is written: the schema's
+    types and ranges (values from ``--config`` or a resumed run skip the flags' checks), the rules between
+    keys, the memory ``copies`` such runs at once need (:func:`memory_needed`), and the env's and the
+    filter's own checks; ``where`` (the file the config came from) starts each message. Returns what a
+    checkpoint of the run must match: ``{"q_shape": ...}``."""
+    validate(c, config_schema(), where or "the run's config")
+    try:
+        if not c["epsilon_end"] <= c["epsilon_start"]:
+            raise ValueError(f"epsilon_end must be in (0, epsilon_start], got {c['epsilon_end']!r}")
+        if noise_unknown(c) and c["filter"] != "pf":
             raise ValueError(f"noise_guess and fit_noise need filter pf, got filter {c['filter']!r}")
-        if not 0 < c["noise_guess"] < float("inf"):
-            raise ValueError(f"noise_guess must be a finite number > 0, got {c['noise_guess']!r}")
-        OnlineNoiseFit(every=c["fit_every"], lr=c["fit_lr"])  # its checks of fit_every and fit_lr
-    make_grid_env(c["env"], c["filter"], 1, 0, c["num_particles"])  # the filter name's, env's and filter's checks
+        grid = make_grid_env(c["env"], "none", 1, 0)  # the env's checks; its nodes and actions size the Q-table
+        shape = (c["grid_points"],) * 2 + ((grid.num_nodes,) if c["node_index"] else ()) + (grid.num_actions,)
+        cli.check_memory({k: copies * v for k, v in memory_needed(c, shape).items()})
+        if noise_unknown(c):
+            OnlineNoiseFit(every=c["fit_every"], lr=c["fit_lr"])  # its checks of fit_every and fit_lr
+        make_grid_env(c["env"], c["filter"], 1, 0, c["num_particles"])  # the filter's checks
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}" if where else str(exc)) from None
+    return {"q_shape": shape}
+
+
+PARTICLE_BYTES = 64  # a floor per particle in the filter's step: a 2-D float32 state x 8 (measured: ~116 bytes)
+ENV_BYTES = 256  # a floor per env row (its state, observation, reward, flags; measured: 310 raw, 1,150 with kf)
+LOG_BYTES = 96  # a floor per finished episode in the logs (three Python numbers in lists)
+
+
+def memory_needed(c: dict, q_shape: tuple[int, ...]) -> dict[str, float]:
+    """A floor of the memory a run holds, by what it comes from: the training env (``num_envs`` rows, each with
+    ``num_particles`` particles under ``pf``), the evaluation envs (``eval_episodes`` rows, greedy and random),
+    the Q-table and the episode logs. Each name quotes the counts, as :func:`trainers.cli.check_memory` says it."""
+    particles = c["num_particles"] if c["filter"] == "pf" else 0
+    row = f"({ENV_BYTES} bytes" + (f" + num_particles {particles} x {PARTICLE_BYTES} bytes)" if particles else ")")
+    per_row = ENV_BYTES + particles * PARTICLE_BYTES
+    return {f"the training env: num_envs {c['num_envs']} x {row}": c["num_envs"] * per_row,
+            f"the evaluation envs: eval_episodes {c['eval_episodes']} x {row} + the random policy's":
+                c["eval_episodes"] * (per_row + ENV_BYTES),
+            f"the Q-table: grid_points {c['grid_points']} -> {list(q_shape)} x 8 bytes": 8 * math.prod(q_shape),
+            f"the episode logs: episodes {c['episodes']} x {LOG_BYTES} bytes": c["episodes"] * LOG_BYTES}
+
+
+def checkpoint_schema(c: dict, q_shape: tuple[int, ...]) -> Record:
+    """What a checkpoint of this run holds (see ``train``'s ``checkpoint``), the sizes its config sets."""
+    B = c["num_envs"]
+    fields = {"q": Tensor(torch.float64, q_shape),
+              "counters": Record({"finished": Int(0, c["episodes"]), "env_steps": Int(0), "wall_time": Float(0),
+                                  "cpu_time": Float(0)}),
+              "ret": Tensor(torch.float64, (B,)), "len": Tensor(torch.long, (B,)),
+              "rng": rng_spec(("env", "agent") if c["filter"] == "none" else ("env", "filter", "agent")),
+              "logs": Record({k: Tensor(dtype, (None,)) for k, dtype in LOGS.items()}),
+              "carry": MapOf(Tensor(shape=None))}
+    if c["fit_noise"]:
+        fields["noise"] = Record({"model": MapOf(Tensor()), "fit": MapOf(Anything()), "log": Tensor(torch.float64)})
+    return Record(fields, name="a checkpoint of python -m trainers.qtable")
+
+
+METRICS_SCHEMA = Record({"episodes": Int(1), "eval": Record({"success_rate": Float(0, 1)}, extra=True)}, extra=True)
+"""What is read back from a finished run's ``metrics.json`` (``--seeds`` reports each seed's greedy success)."""
+RESUMABLE = ("threads",)  # a resume may change it in config.json: the thread count does not change the results
+
+
+def check_checkpoint(c: dict, state: dict) -> None:
+    """``ValueError`` when a checkpoint's parts disagree with each other (the logs and the episode counter) or
+    its carried env state does not fit the run's batch."""
+    finished = state["counters"]["finished"]
+    for key, log in state["logs"].items():
+        if log.numel() != finished:
+            raise ValueError(f"logs.{key} holds {log.numel()} episodes, counters.finished says {finished}")
+    TensorDict(dict(state["carry"]), batch_size=[c["num_envs"]]).unflatten_keys("/")
 
 
 def noise_unknown(cfg: dict) -> bool:
@@ -258,66 +342,94 @@ def phase_metrics(cfg: dict, returns: torch.Tensor, successes: torch.Tensor) -> 
 
 
 def main(argv: list[str] | None = None) -> dict | None:
-    args, cfg = parse_args(sys.argv[1:] if argv is None else list(argv))
+    """One run (or ``--seeds``: one per seed); its metrics, also in ``OUT/metrics.json`` (``None`` when
+    ``--stop-after`` stopped it at a checkpoint)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args, cfg = parse_args(argv)
     if args.resume is not None and args.config is not None:
         fail(PROG, "--config cannot be given with --resume (a resumed run keeps its config.json)")
     if args.seeds is not None:
-        return run_seeds(args, cfg)
+        return run_seeds(args, cfg, argv)
     if args.workers:
         fail(PROG, "--workers needs --seeds (it is how many of the seeds' runs go at once)")
+    # 1. Everything checked before anything is written: the config (the one resumed, too), the memory it
+    #    needs, and that its directory can be written.
     try:
         if args.resume is not None:
-            run, cfg = RunDir.resume(args.resume, training_defaults())
-            check_config(cfg)
-            ckpt = run.load_checkpoint(map_location=cfg["device"])
-        else:
-            check_config(cfg)
-            out = cli.writable_dir(args.out or f"runs/qtable-{cfg['filter']}-{cfg['seed']}", PROG)
-            run, ckpt = RunDir.start(out, cfg, overwrite=args.overwrite), None
+            run, cfg = RunDir.resume(args.resume, config_schema())
+        sizes = check_config(cfg, where=None if args.resume is None else str(run.file(CONFIG)))
+        out = run.path if args.resume is not None else cli.writable_dir(
+            args.out or f"runs/qtable-{cfg['filter']}-{cfg['seed']}", PROG)
     except (RunError, ValueError) as exc:
         fail(PROG, exc)
-    share = CoreShare(cfg["threads"])
-    try:
-        return train(cfg, run, ckpt, share, progress=not args.quiet, stop_after=args.stop_after)
-    finally:
-        share.close()
+    # 2. One writer from here until metrics.json: a fresh run's config.json, or the checkpoint resumed.
+    with cli.hold(PROG, out):
+        try:
+            if args.resume is None:
+                run, ckpt = RunDir.start(out, cfg, overwrite=args.overwrite), None
+            else:
+                ckpt = run.load_checkpoint(map_location=cfg["device"], mutable=RESUMABLE,
+                                           schema=checkpoint_schema(cfg, sizes["q_shape"]),
+                                           check=lambda state: check_checkpoint(cfg, state))
+        except RunError as exc:
+            fail(PROG, exc)
+        share = CoreShare(cfg["threads"])
+        try:
+            return train(cfg, run, ckpt, share, progress=not args.quiet, stop_after=args.stop_after)
+        except KeyboardInterrupt:
+            raise cli.interrupted(PROG, run.path) from None
+        finally:
+            share.close()
 
 
-def run_seeds(args: argparse.Namespace, cfg: dict) -> dict[int, dict]:
+def run_seeds(args: argparse.Namespace, cfg: dict, argv: list[str]) -> dict[int, dict]:
     """``--seeds K1 K2 ...``: one run per seed in ``OUT/seed-<k>/``, each exactly the run ``--seed k`` writes
     alone (the shared config in ``OUT/config.yaml``), one after another in this process or ``--workers`` at
     once (:func:`trainers.experiments.run_units`: finished runs are kept, interrupted ones resumed; a run of
-    another config is replaced only with ``--overwrite``). Returns ``{seed: metrics}``."""
+    another config is replaced only with ``--overwrite``). ``OUT`` is locked while they run (each seed's run
+    locks its own directory too). Returns ``{seed: metrics}``."""
     from trainers.experiments import Unit, run_units
 
     if args.resume is not None:
         fail(PROG, "--seeds cannot be given with --resume (run the --seeds command again: it resumes its runs)")
     seeds = cli.distinct_seeds(args.seeds, PROG)
     try:
-        check_config(cfg)
+        check_config(cfg, copies=max(1, min(args.workers, len(seeds))))
     except ValueError as exc:
         fail(PROG, exc)
     out = cli.writable_dir(args.out or f"runs/qtable-{cfg['filter']}-seeds", PROG)
-    units = []
-    for k in seeds:
-        unit_dir = out / f"seed-{k}"
-        run = RunDir(unit_dir)
-        if run.file(CONFIG).exists():
-            try:
-                differ = config_diff(run.read_json(CONFIG), {**cfg, "seed": k})
-            except RunError:
-                differ = ["config.json"]
-            if args.overwrite or differ:
-                if not args.overwrite:
-                    fail(PROG, f"{unit_dir}: holds a run of another config ({differ[0]} differs); pass --overwrite "
-                               "to replace it")
+    with cli.hold(PROG, out):
+        units, replaced = [], []
+        for k in seeds:
+            unit_dir = out / f"seed-{k}"
+            run = RunDir(unit_dir)
+            if run.file(CONFIG).exists():
+                try:
+                    differ = config_diff(run.read_json(CONFIG), {**cfg, "seed": k})
+                except RunError:
+                    differ = ["config.json"]
+                if not differ and run.finished() and not run.finished(METRICS_SCHEMA):  # finish it again
+                    print(f"warning: {run.file(METRICS)} is no metrics of a qtable run; it is written again from "
+                          "the run's last checkpoint", file=sys.stderr)
+                    run.file(METRICS).unlink()
+                if args.overwrite or differ:
+                    if not args.overwrite:
+                        fail(PROG, f"{unit_dir}: holds a run of another config ({differ[0]} differs); pass "
+                                   "--overwrite to replace it")
+                    replaced.append(unit_dir)
+            argv_k = ["--config", str(out / "config.yaml"), "--seed", str(k), *(["--quiet"] if args.quiet else []),
+                      *(["--stop-after", str(args.stop_after)] if args.stop_after else [])]
+            units.append(Unit(f"seed-{k}", "qtable", argv_k, unit_dir, {"seed": k}))
+        with cli.hold(PROG, *replaced):  # none of them is being written by another process
+            for unit_dir in replaced:
                 shutil.rmtree(unit_dir)
-        argv = ["--config", str(out / "config.yaml"), "--seed", str(k), *(["--quiet"] if args.quiet else []),
-                *(["--stop-after", str(args.stop_after)] if args.stop_after else [])]
-        units.append(Unit(f"seed-{k}", "qtable", argv, unit_dir, {"seed": k}))
-    atomic_write_text(out / "config.yaml", yaml.safe_dump({k: v for k, v in cfg.items() if k != "seed"},
-                                                          sort_keys=False))
-    results = run_units(units, workers=args.workers, progress=not args.quiet)
+        atomic_write_text(out / "config.yaml", yaml.safe_dump({k: v for k, v in cfg.items() if k != "seed"},
+                                                              sort_keys=False))
+        try:
+            results = run_units(units, workers=args.workers, progress=not args.quiet)
+        except KeyboardInterrupt:
+            again = [w for w in argv if w != "--overwrite"]  # it would replace the runs it resumes
+            raise cli.interrupted(PROG, out, resume=again) from None
     failed = [f"seed-{u.meta['seed']}: {results[u.name]['error']}" for u in units
               if results[u.name]["status"] == "failed"]
     if failed:
@@ -473,4 +585,4 @@ def train(cfg: dict, run: RunDir, ckpt: dict | None, share: CoreShare, progress:
 
 
 if __name__ == "__main__":
-    main()
+    cli.entry(main, PROG)
