@@ -73,7 +73,7 @@ def hand_predict(m, p, u):
 
 # ---- the Kalman filter ------------------------------------------------------------------------
 def test_kalman_steps_equal_the_textbook_equations():
-    kf = KalmanFilter(linear_model())
+    kf = KalmanFilter(linear_model(), gate=None)  # the textbook filter takes every reading
     g = torch.Generator().manual_seed(0)
     zs = torch.randn(4, 3, 3, generator=g, dtype=F64)  # [T, B, Z]
     us = torch.randn(4, 3, 1, generator=g, dtype=F64)

@@ -217,12 +217,18 @@ def check_writable(directory: Path | str, what: str = "") -> None:
         raise RunError(f"{label}: cannot be written ({exc.strerror or exc})") from None
 
 
-def _lock_holder(fd: int) -> str:
-    try:
-        text = os.pread(fd, 32, 0).decode(errors="replace").strip()
-    except OSError:
-        text = ""
-    return f"pid {text}" if text.isdigit() else "pid unknown"
+def _lock_holder(fd: int, wait: float = 1.0) -> str:
+    """The pid the lock's holder wrote into it; a holder that has just taken the lock may not have written it
+    yet, so the file is read again for up to ``wait`` seconds."""
+    deadline = time.monotonic() + wait
+    while True:
+        try:
+            text = os.pread(fd, 32, 0).decode(errors="replace").strip()
+        except OSError:
+            text = ""
+        if text.isdigit() or time.monotonic() >= deadline:
+            return f"pid {text}" if text.isdigit() else "pid unknown"
+        time.sleep(0.01)
 
 
 class RunLock:
