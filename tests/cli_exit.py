@@ -60,3 +60,13 @@ def dead_pid() -> int:
     """The pid of a process that has ended (a writer killed before it could clean up)."""
     return int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                               text=True, check=True).stdout)
+
+
+def deny_writes(monkeypatch, directory: Path) -> None:
+    """``os.access`` says ``directory`` may not be written, as for a user without the right (root writes anywhere)."""
+    real_access = os.access
+
+    def read_only(path, mode, **kw):
+        return False if mode & os.W_OK and Path(path) == Path(directory) else real_access(path, mode, **kw)
+
+    monkeypatch.setattr(os, "access", read_only)

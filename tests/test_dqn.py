@@ -20,7 +20,7 @@ from tensordict import TensorDict
 from torch.nn import functional as F
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from tests.cli_exit import dead_pid, expect_one_line_exit, lock_held_elsewhere, snapshot
+from tests.cli_exit import dead_pid, deny_writes, expect_one_line_exit, lock_held_elsewhere, snapshot
 from trainers import cli, dqn, experiments, plots
 from trainers.rundir import RunDir, RunError, load_tensors
 
@@ -291,12 +291,7 @@ def test_another_trainers_run_directory_is_one_line(run_copy, capsys):
 
 
 def test_a_read_only_run_directory_is_refused_before_training(run_copy, capsys, monkeypatch):
-    real_access = os.access
-
-    def read_only(path, mode, **kw):  # as for a user who may not write there (root writes anywhere)
-        return False if mode & os.W_OK and Path(path) == run_copy else real_access(path, mode, **kw)
-
-    monkeypatch.setattr(os, "access", read_only)
+    deny_writes(monkeypatch, run_copy)
     before = snapshot(run_copy)
     _fails(["--resume", str(run_copy), "--total-frames", "768"], capsys, str(run_copy), "read-only")
     assert snapshot(run_copy) == before

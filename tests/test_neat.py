@@ -28,7 +28,7 @@ from neat.graphs import feed_forward_layers
 
 import configs
 from envs.car_arms import car_env
-from tests.cli_exit import dead_pid, expect_one_line_exit, lock_held_elsewhere, snapshot
+from tests.cli_exit import dead_pid, deny_writes, expect_one_line_exit, lock_held_elsewhere, snapshot
 from trainers import cli, experiments
 from trainers import feed_forward as ff
 from trainers import neat as tn
@@ -669,12 +669,7 @@ def test_another_trainers_run_directory_is_one_line(tmp_path, finished_run, caps
 
 def test_a_read_only_run_directory_is_refused_before_evolving(tmp_path, finished_run, capsys, monkeypatch):
     out = copy_run(finished_run, tmp_path)
-    real_access = os.access
-
-    def read_only(path, mode, **kw):  # as for a user who may not write there (root writes anywhere)
-        return False if mode & os.W_OK and Path(path) == out else real_access(path, mode, **kw)
-
-    monkeypatch.setattr(os, "access", read_only)
+    deny_writes(monkeypatch, out)
     before = snapshot(out)
     line = one_line_exit(capsys, ["--resume", str(out), "--generations", "3"])
     assert str(out) in line and "read-only" in line and snapshot(out) == before

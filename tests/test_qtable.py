@@ -22,7 +22,7 @@ import torch
 
 import configs
 from envs.grid import GridNavEnv
-from tests.cli_exit import dead_pid, expect_one_line_exit, lock_held_elsewhere, snapshot
+from tests.cli_exit import dead_pid, deny_writes, expect_one_line_exit, lock_held_elsewhere, snapshot
 from trainers import cli, qtable, rundir
 from trainers.rundir import RunDir, load_tensors
 
@@ -428,12 +428,7 @@ def test_another_trainers_run_directory_is_one_line(runs, tmp_path, capsys):
 
 def test_a_read_only_run_directory_is_refused_before_training(runs, tmp_path, capsys, monkeypatch):
     cut = cut_copy(runs, tmp_path)
-    real_access = os.access
-
-    def read_only(path, mode, **kw):  # as for a user who may not write there (root writes anywhere)
-        return False if mode & os.W_OK and Path(path) == cut else real_access(path, mode, **kw)
-
-    monkeypatch.setattr(os, "access", read_only)
+    deny_writes(monkeypatch, cut)
     before = snapshot(cut)
     with count_steps() as calls:
         line = one_line_exit(capsys, ["--resume", str(cut), "--quiet"])
