@@ -454,3 +454,15 @@ def test_dqn_pipeline_that_runs_at_zero_success_is_not_evidence(tmp_path):
     assert not any(x["verdict"] == "supported" for x in data["claims"])
     row = next(ln for ln in report.render(data).splitlines() if ln.startswith("| Extension: the filter transform"))
     assert "| **runs** | - | - |" in row
+
+
+def test_a_run_whose_metrics_the_report_cannot_read_is_listed_not_a_traceback(tmp_path):
+    records = [fake_neat_run(tmp_path, arm, s, 500 + 10 * s, 8000, car="deterministic")
+               for arm in ("none", "pf") for s in range(3)]
+    bad = tmp_path / records[1]["out"] / "metrics.json"
+    bad.write_text(json.dumps({"best": 1.0}))  # valid JSON, not a NEAT run's metrics
+    data = report.build(write_units(tmp_path, records))
+    problems = [p for st in data["stages"] for p in st["problems"]]
+    assert any(str(bad) in p and "'mean'" in p for p in problems), problems
+    retest = next(c for c in data["claims"] if c["id"] == "neat.retest.pf-vs-none@deterministic/20/50")
+    assert (retest["a"]["n"], retest["b"]["n"]) == (3, 2)

@@ -23,7 +23,7 @@ from pathlib import Path
 import configs
 from trainers import cli, plots, stats
 from trainers.plots import LABELS
-from trainers.rundir import RunDir, RunError, atomic_write_text, json_ready, read_json, write_json
+from trainers.rundir import RunDir, RunError, atomic_write_text, json_ready, read_json, validate, write_json
 
 PROG = "python -m trainers.report"
 ARMS = ("none", "dead-reckoning", "kf", "pf", "pose", "learned", "oracle")
@@ -160,6 +160,26 @@ def not_tested(cid: str, text: str, why: str) -> dict:
 
 
 # ---- loading what the units saved -----------------------------------------------------------
+def _reads() -> dict:
+    """What the report reads from each stage's ``metrics.json`` (its other keys are free): a run whose file does
+    not fit is reported as unreadable (one line naming the file and the key), never a traceback."""
+    from trainers.rundir import Bool, Float, Int, ListOf, Nullable, Record
+
+    number = Nullable(Float())  # NaN and infinities are stored as null
+    phase = Record({"n": Int(0), "mean": number, "variance": number, "std": number, "cv": number,
+                    "cv_meaningful": Bool()}, extra=True)
+    qtable = Record({"eval": Record({"success_rate": Float(0, 1), "successes": Int(0), "episodes": Int(1)},
+                                    extra=True),
+                     "phases": Record({ph: Record({"raw": phase, "sliding_mean": phase,
+                                                   "train_success_rate": Nullable(Float(0, 1))}, extra=True)
+                                       for ph in ("early", "late")}, extra=True)}, extra=True)
+    retest = Record({"mean": Float(), "angle_noise": Float(0), "distance_noise": Float(0)}, extra=True)
+    neat = Record({"best": Float(), "mean": Float(), "mean_per_generation": ListOf(Float(), min_len=1),
+                   "retest": Record({"trained": retest, "higher": retest}, extra=True)}, extra=True)
+    dqn = Record({"success_rate": Float(0, 1), "mean_return": number, "obs_rmse": number}, extra=True)
+    return {"qtable": qtable, "sweep": qtable, "neat": neat, "dqn": dqn}
+
+
 def read_plan(out: Path) -> dict:
     """``OUT/units.json``, checked: ``RunError`` (one line naming the file) when it is not a reproduction's record
     or when its units were run at more than one scale (a report never mixes scales)."""
@@ -198,10 +218,15 @@ def load_units(out: Path) -> list[dict]:
                                 "meta": r["meta"] | {"seed": k}, "seeds": None,
                                 "wall_s": (r.get("wall_s") or 0.0) / len(seeds),
                                 "ran_s": None if r.get("ran_s") is None else r["ran_s"] / len(seeds)})
+    reads = _reads()
     for r in records:
         run = RunDir(out / r["out"])
         try:
             r["config"], r["metrics"] = run.read_json("config.json"), run.read_json("metrics.json")
+            if not isinstance(r["config"], dict):
+                raise RunError(f"{run.file('config.json')}: holds {type(r['config']).__name__}, expected a mapping")
+            if r["meta"].get("stage") in reads:
+                validate(r["metrics"], reads[r["meta"]["stage"]], str(run.file("metrics.json")))
         except RunError as exc:
             r["config"] = r["metrics"] = None
             r["problem"] = str(exc) if r.get("status") != "failed" else r.get("error") or str(exc)
