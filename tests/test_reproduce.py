@@ -203,8 +203,10 @@ def test_an_interrupted_reproduction_leaves_its_record_and_a_report_of_what_fini
         return real(unit, *args)
 
     monkeypatch.setattr(experiments, "run_unit", killed_at_the_third_unit)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt) as stopped:
         reproduce.main(["--scale", "tiny", "--stages", "qtable", "--out", str(out), "--quiet", "--workers", "0"])
+    assert "units.json" in str(stopped.value) and (  # the one line `python -m` prints names the resume command
+        f"continue with: python -m trainers.reproduce --scale tiny --stages qtable --out {out}") in str(stopped.value)
     recorded = units(out)
     assert [u["status"] for u in recorded.values()] == ["done", "done"] + ["pending"] * 4
     assert all(recorded[n]["wall_s"] > 0 for n in calls[:2])

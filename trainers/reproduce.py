@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -161,6 +162,9 @@ def main(argv: list[str] | None = None) -> Path:
                                             on_result=record, rerun_mismatched=args.rerun_mismatched)
         except ValueError as exc:
             cli.fail(PROG, exc)
+        except KeyboardInterrupt:  # units.json holds what finished; the same command continues from there
+            raise cli.Interrupted(f"stopped; {out / 'units.json'} records the units that finished; continue with: "
+                                  f"{PROG} {shlex.join(argv)}") from None
     record()
     counts = {s: sum(r["status"] == s for r in results.values()) for s in ("done", "reused", "failed", "pending")}
     print("[reproduce] units: " + ", ".join(f"{n} {s}" for s, n in counts.items()), flush=True)
@@ -173,4 +177,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main()
+    cli.entry(main, PROG)
