@@ -104,3 +104,11 @@ def test_the_learned_arm_needs_its_model_file_and_no_other_arm_takes_one(tmp_pat
     (tmp_path / "bad.pt").write_bytes(b"not a model")
     with pytest.raises(ValueError, match="bad.pt"):
         car_env("learned", 2, radar_model=tmp_path / "bad.pt")
+
+
+def test_the_module_example_runs():
+    import doctest
+
+    import envs.car_arms
+
+    assert doctest.testmod(envs.car_arms, raise_on_error=False).failed == 0
