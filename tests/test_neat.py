@@ -923,3 +923,21 @@ def test_the_learned_filter_needs_its_model_file_and_refuses_a_bad_one(tmp_path,
     line = one_line_exit(capsys, ["--filter", "pf", "--pf-model", "learned", "--radar-model",
                                   str(tmp_path / "model.pt"), "--out", str(out), *TINY])
     assert "model.pt" in line and not out.exists()
+
+
+def test_spawn_counts_reach_the_population_where_neats_single_trimming_pass_gives_up():
+    ours, theirs = object.__new__(ns.ExactSpawnReproduction), object.__new__(neat.DefaultReproduction)
+    with pytest.raises(RuntimeError, match="Internal error adjusting spawn counts"):
+        theirs._adjust_spawn_exact([8] * 5, 30, 3)  # five species of 8 for 30 need two passes
+    assert ours._adjust_spawn_exact([8] * 5, 30, 3) == [6] * 5
+    rng = random.Random(0)
+    for _ in range(300):  # where neat's own pass suffices, the counts are neat's
+        case, pop = [rng.randint(3, 14) for _ in range(rng.randint(1, 9))], rng.randint(27, 60)
+        got = ours._adjust_spawn_exact(list(case), pop, 3)
+        assert sum(got) == pop or len(case) * 3 > pop and got == case, (case, pop, got)
+        assert min(got) >= 3
+        try:
+            assert got == theirs._adjust_spawn_exact(list(case), pop, 3)
+        except RuntimeError:
+            pass
+    assert ns.load_config().reproduction_type is ns.ExactSpawnReproduction

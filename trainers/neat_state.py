@@ -55,6 +55,31 @@ class BoundedSpeciesSet(neat.DefaultSpeciesSet):
             self.reporters.info(f"BoundedSpeciesSet: merged {merged} species to keep {limit} at most")
 
 
+class ExactSpawnReproduction(neat.DefaultReproduction):
+    """``DefaultReproduction`` whose spawn counts always add up to the population size.
+
+    neat-python 2.0 trims too many offspring one per species per pass, from the largest down, but gives up after
+    a single pass ("Internal error adjusting spawn counts"), though more passes would reach the population size
+    while every species keeps ``min_species_size`` (five species of 8 for a population of 30 need two passes).
+    This goes on while a pass trims anything; where neat's one pass suffices the counts are neat's own.
+    """
+
+    def _adjust_spawn_exact(self, spawn_amounts, pop_size, min_species_size):
+        if sum(spawn_amounts) <= pop_size:
+            return super()._adjust_spawn_exact(spawn_amounts, pop_size, min_species_size)
+        if len(spawn_amounts) * min_species_size > pop_size:  # neat's own message for what cannot be met
+            return super()._adjust_spawn_exact(spawn_amounts, pop_size, min_species_size)
+        spawn = list(spawn_amounts)
+        order = sorted(range(len(spawn)), key=lambda k: spawn[k], reverse=True)  # neat's order: largest first
+        remaining = sum(spawn) - pop_size
+        while remaining > 0:
+            for k in order:
+                if remaining > 0 and spawn[k] > min_species_size:
+                    spawn[k] -= 1
+                    remaining -= 1
+        return spawn
+
+
 def read_ini(path) -> dict:
     """The sections of a neat-python config file as ``{section: {key: text}}``."""
     parser = configparser.ConfigParser()
@@ -104,6 +129,7 @@ def load_config(path=None) -> neat.Config:
         raise ValueError(f"NEAT config {str(path)!r}: seed = {config.seed} in [NEAT] breaks exact resume; "
                          "remove it and pass --seed")
     config.species_set_type = BoundedSpeciesSet  # its settings are [DefaultSpeciesSet]'s
+    config.reproduction_type = ExactSpawnReproduction  # and these [DefaultReproduction]'s
     return config
 
 
